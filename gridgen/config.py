@@ -1,0 +1,269 @@
+"""One validated description of how a grid is made: what a shard stores and a dataset checks.
+
+Sections mirror the TOML file layout (``[grid]``, ``[ground]``, ``[ego]``, ``[free_space]``,
+``[masses]``, ``[aging]``); every field has the paper's default.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+FRAME_MODES = ("vehicle", "world")
+GROUND_METHODS = ("mrf", "band", "ransac")
+FREE_SPACE_METHODS = ("ray", "reference")
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid; the message names the field."""
+
+
+@dataclass(frozen=True)
+class GridSection:
+    """Grid geometry: square grid of ``size`` × ``size`` cells centred on the sensor."""
+
+    size: int = 128
+    resolution_m: float = 1.0 / 3.0
+    frame_mode: str = "vehicle"
+
+    def validate(self) -> None:
+        _require(self.size >= 8 and self.size % 2 == 0, "grid.size", "must be an even integer >= 8")
+        _require(0.0 < self.resolution_m <= 10.0, "grid.resolution_m", "must be in (0, 10]")
+        _require(self.frame_mode in FRAME_MODES, "grid.frame_mode", f"must be one of {FRAME_MODES}")
+
+
+@dataclass(frozen=True)
+class GroundSection:
+    """Ground removal (reference-notes §1 for ``mrf``) and the point crop applied before it."""
+
+    method: str = "mrf"
+    mrf_cell_m: float = 0.4
+    mrf_threshold_m: float = 0.3
+    empty_ground_z_m: float = -1.73
+    band_height_m: float = 0.25
+    ransac_iterations: int = 64
+    ransac_threshold_m: float = 0.15
+    ransac_seed: int = 0
+    max_z_m: float = 3.5
+    max_xy_m: float = 31.6
+
+    def validate(self) -> None:
+        _require(self.method in GROUND_METHODS, "ground.method", f"must be one of {GROUND_METHODS}")
+        _require(self.mrf_cell_m > 0, "ground.mrf_cell_m", "must be > 0")
+        _require(self.mrf_threshold_m > 0, "ground.mrf_threshold_m", "must be > 0")
+        _require(self.band_height_m > 0, "ground.band_height_m", "must be > 0")
+        _require(self.ransac_iterations >= 1, "ground.ransac_iterations", "must be >= 1")
+        _require(self.ransac_threshold_m > 0, "ground.ransac_threshold_m", "must be > 0")
+        _require(self.max_xy_m > 0, "ground.max_xy_m", "must be > 0")
+
+
+@dataclass(frozen=True)
+class EgoSection:
+    """The ego vehicle's box in the sensor frame: its returns are dropped, its cells may be marked."""
+
+    box_x_min_m: float = -1.51
+    box_x_max_m: float = 2.75
+    box_half_width_m: float = 1.5
+    min_range_m: float = 0.8
+    footprint: bool = True
+
+    def validate(self) -> None:
+        _require(self.box_x_min_m < self.box_x_max_m, "ego.box_x_min_m", "must be < ego.box_x_max_m")
+        _require(self.box_half_width_m >= 0, "ego.box_half_width_m", "must be >= 0")
+        _require(self.min_range_m >= 0, "ego.min_range_m", "must be >= 0")
+
+
+@dataclass(frozen=True)
+class FreeSpaceSection:
+    """How free space is proven: ``ray`` to every return, or the paper's ``reference`` boundary rays."""
+
+    method: str = "ray"
+    reference_rays: int = 508
+
+    def validate(self) -> None:
+        _require(
+            self.method in FREE_SPACE_METHODS, "free_space.method", f"must be one of {FREE_SPACE_METHODS}"
+        )
+        _require(self.reference_rays >= 4, "free_space.reference_rays", "must be >= 4")
+
+
+@dataclass(frozen=True)
+class MassesSection:
+    """Measurement masses given to occupied, free and ego cells."""
+
+    occupied: float = 0.95
+    free: float = 0.95
+    ego: float = 1.0
+
+    def validate(self) -> None:
+        for name in ("occupied", "free", "ego"):
+            value = getattr(self, name)
+            _require(0.0 <= value <= 1.0, f"masses.{name}", "must be in [0, 1]")
+
+
+@dataclass(frozen=True)
+class AgingSection:
+    """Information aging: both masses × alpha per ``period_s`` before each update."""
+
+    alpha: float = 0.9
+    period_s: float = 0.1
+
+    def validate(self) -> None:
+        _require(0.0 <= self.alpha <= 1.0, "aging.alpha", "must be in [0, 1]")
+        _require(self.period_s > 0, "aging.period_s", "must be > 0")
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    """Everything that determines a grid sequence; stored as JSON in every shard."""
+
+    grid: GridSection = field(default_factory=GridSection)
+    ground: GroundSection = field(default_factory=GroundSection)
+    ego: EgoSection = field(default_factory=EgoSection)
+    free_space: FreeSpaceSection = field(default_factory=FreeSpaceSection)
+    masses: MassesSection = field(default_factory=MassesSection)
+    aging: AgingSection = field(default_factory=AgingSection)
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            getattr(self, f.name).validate()
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """Plain nested dict, section by section."""
+        return asdict(self)
+
+    def to_json(self) -> str:
+        """Canonical JSON (sorted keys), the form stored in shards and hashed."""
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    def digest(self) -> str:
+        """Short SHA-256 of the canonical JSON: identifies a configuration in manifests."""
+        return hashlib.sha256(self.to_json().encode()).hexdigest()[:16]
+
+    def to_toml(self) -> str:
+        """The configuration as a TOML document that :func:`load_config` reads back."""
+        lines: list[str] = []
+        for section, values in self.to_dict().items():
+            lines.append(f"[{section}]")
+            for key, value in values.items():
+                lines.append(f"{key} = {_toml_value(value)}")
+            lines.append("")
+        return "\n".join(lines)
+
+    def with_overrides(self, overrides: dict[str, Any]) -> GridConfig:
+        """A copy with dotted ``section.field`` values replaced (validated like a file)."""
+        nested: dict[str, dict[str, Any]] = {}
+        for dotted, value in overrides.items():
+            section, _, key = dotted.partition(".")
+            if not key:
+                raise ConfigError(f"override {dotted!r}: expected section.field")
+            nested.setdefault(section, {})[key] = value
+        return _merge(self, nested)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> GridConfig:
+        """Build from nested sections; unknown sections or fields are errors naming them."""
+        return _merge(cls(), data)
+
+    @classmethod
+    def from_json(cls, text: str) -> GridConfig:
+        """Inverse of :meth:`to_json`."""
+        return cls.from_dict(json.loads(text))
+
+    @property
+    def cell_centres_m(self) -> tuple[float, float]:
+        """Offset of cell 0's centre from the grid origin, (x, y) in metres."""
+        half = self.grid.size / 2
+        return ((0.5 - half) * self.grid.resolution_m, (0.5 - half) * self.grid.resolution_m)
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> GridConfig:
+    """Read a TOML configuration (or the defaults when ``path`` is None) and apply overrides."""
+    config = GridConfig()
+    if path is not None:
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError as exc:
+            raise ConfigError(f"{path}: no such configuration file") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+        try:
+            config = GridConfig.from_dict(data)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: {exc}") from exc
+    if overrides:
+        config = config.with_overrides(overrides)
+    return config
+
+
+def _merge(config: GridConfig, data: dict[str, Any]) -> GridConfig:
+    sections = {f.name: f for f in fields(config)}
+    updates: dict[str, Any] = {}
+    for section_name, values in data.items():
+        if section_name not in sections:
+            raise ConfigError(f"unknown section [{section_name}] (known: {', '.join(sections)})")
+        if not isinstance(values, dict):
+            raise ConfigError(f"[{section_name}] must be a table")
+        section = getattr(config, section_name)
+        known = {f.name: f for f in fields(section)}
+        typed: dict[str, Any] = {}
+        for key, value in values.items():
+            if key not in known:
+                raise ConfigError(f"unknown field {section_name}.{key} (known: {', '.join(known)})")
+            typed[key] = _coerce(f"{section_name}.{key}", value, type(getattr(section, key)))
+        updates[section_name] = replace(section, **typed)
+    try:
+        return replace(config, **updates)
+    except ConfigError:
+        raise
+
+
+def _coerce(name: str, value: Any, expected: type) -> Any:
+    if expected is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return value.lower() in ("true", "1", "yes")
+        raise ConfigError(f"{name} must be true or false, got {value!r}")
+    if expected is int:
+        if isinstance(value, bool) or not isinstance(value, (int, str)):
+            raise ConfigError(f"{name} must be an integer, got {value!r}")
+        try:
+            return int(value)
+        except ValueError as exc:
+            raise ConfigError(f"{name} must be an integer, got {value!r}") from exc
+    if expected is float:
+        if isinstance(value, bool):
+            raise ConfigError(f"{name} must be a number, got {value!r}")
+        try:
+            return float(value)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{name} must be a number, got {value!r}") from exc
+    if expected is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{name} must be a string, got {value!r}")
+        return value
+    return value
+
+
+def _require(condition: bool, name: str, message: str) -> None:
+    if not condition:
+        raise ConfigError(f"{name} {message}")
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)
+    return repr(value)

@@ -1,0 +1,1 @@
+"""Datasets over shards, the paper's training protocol, evaluation and reports."""
