@@ -37,9 +37,16 @@ def source_class(fmt: str) -> type[LogSource]:
 
 
 def find_logs(
-    paths: list[Path] | list[str], options: SourceOptions | None = None, fmt: str | None = None
+    paths: list[Path] | list[str],
+    options: SourceOptions | None = None,
+    fmt: str | None = None,
+    errors: list[ReaderError] | None = None,
 ) -> list[LogSource]:
-    """Every log at or below each path, each opened with the reader of its (guessed) format."""
+    """Every log at or below each path, each opened with the reader of its (guessed) format.
+
+    A log that is found but cannot be opened raises :class:`ReaderError`, or, when ``errors`` is a list,
+    is appended to it so that the other logs can still be used.
+    """
     _load_builtin()
     candidates = [source_class(fmt)] if fmt else [_SOURCES[name] for name in sorted(_SOURCES)]
     logs: list[LogSource] = []
@@ -55,8 +62,13 @@ def find_logs(
                 if key in seen:
                     continue
                 seen.add(key)
-                logs.append(cls(log_path, options))
                 found = True
+                try:
+                    logs.append(cls(log_path, options))
+                except ReaderError as exc:
+                    if errors is None:
+                        raise
+                    errors.append(exc)
         if not found:
             raise ReaderError(
                 path, f"no log of a known format found (formats: {', '.join(sorted(_SOURCES))})"

@@ -1,0 +1,356 @@
+"""The ``gridgen`` command: synthesise logs, convert logs to shards, inspect shards.
+
+The commands only parse arguments and call library functions (``gridgen.convert``, ``gridgen.inspect``,
+``gridgen.render``, ``gridgen.synth``) that the tests also call directly.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from gridgen import __version__
+from gridgen.config import ConfigError, GridConfig, load_config
+from gridgen.errors import GridgenError
+
+app = typer.Typer(
+    name="gridgen",
+    help="Turn LiDAR logs into evidential (Dempster-Shafer) occupancy-grid shards.",
+    no_args_is_help=True,
+    rich_markup_mode="rich",
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+class SynthFormat(str, Enum):
+    kitti = "kitti"
+    mcap = "mcap"
+    rosbag1 = "rosbag1"
+
+
+class OnError(str, Enum):
+    skip = "skip"
+    stop = "stop"
+
+
+class Executor(str, Enum):
+    process = "process"
+    ray = "ray"
+
+
+class Poses(str, Enum):
+    auto = "auto"
+    identity = "identity"
+    lidar_odometry = "lidar-odometry"
+
+
+class Returns(str, Enum):
+    first = "first"
+    both = "both"
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"gridgen {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")
+    ] = False,
+) -> None:
+    """Turn LiDAR logs into evidential (Dempster-Shafer) occupancy-grid shards."""
+
+
+def _fail(message: str, code: int = 2) -> None:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code)
+
+
+def _parse_sets(values: list[str] | None) -> dict[str, str]:
+    overrides = {}
+    for item in values or []:
+        key, sep, value = item.partition("=")
+        if not sep:
+            _fail(f"--set {item!r}: expected section.field=value")
+        overrides[key.strip()] = value.strip()
+    return overrides
+
+
+def _config(config_file: Path | None, sets: list[str] | None) -> GridConfig:
+    try:
+        return load_config(config_file, _parse_sets(sets))
+    except ConfigError as exc:
+        _fail(str(exc))
+        raise  # unreachable: _fail exits
+
+
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--config", "-c", help="TOML grid configuration (see `gridgen config`).", rich_help_panel="Grid"
+    ),
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set", "-s", help="Override one value, e.g. --set grid.frame_mode=world.", rich_help_panel="Grid"
+    ),
+]
+
+
+@app.command(rich_help_panel="Data")
+def synth(
+    out: Annotated[Path, typer.Argument(help="Folder to write the synthetic logs into.")],
+    drives: Annotated[int, typer.Option("--drives", "-n", min=1, help="Number of drives.")] = 1,
+    frames: Annotated[int, typer.Option("--frames", "-f", min=1, help="Sweeps per drive (10 Hz).")] = 200,
+    seed: Annotated[int, typer.Option("--seed", help="World seed: the same seed writes the same bytes.")] = 0,
+    fmt: Annotated[
+        SynthFormat, typer.Option("--format", help="On-disk log format to write.")
+    ] = SynthFormat.kitti,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Simulate drives through a procedural town and write them as real-format logs."""
+    from tqdm.auto import tqdm
+
+    from gridgen import synth as synth_mod
+
+    writers = {
+        SynthFormat.kitti: synth_mod.synthesize_kitti,
+        SynthFormat.mcap: synth_mod.synthesize_mcap,
+        SynthFormat.rosbag1: synth_mod.synthesize_rosbag1,
+    }
+    with tqdm(total=drives * frames, unit="sweep", desc="synth", disable=quiet, leave=False) as bar:
+        paths = writers[fmt](out, drives=drives, frames=frames, seed=seed, progress=bar.update)
+    for path in paths:
+        typer.echo(str(path))
+
+
+@app.command(rich_help_panel="Data")
+def convert(
+    inputs: Annotated[list[Path], typer.Argument(help="Logs, or folders to search for logs.")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Folder for the shards.")],
+    config_file: ConfigOpt = None,
+    sets: SetOpt = None,
+    store_measurements: Annotated[
+        bool, typer.Option(help="Also store each sweep's measurement labels.", rich_help_panel="Grid")
+    ] = False,
+    fmt: Annotated[
+        str | None,
+        typer.Option(
+            "--format",
+            help="Read every input as this format (guessed when omitted; see `formats`).",
+            rich_help_panel="Input",
+        ),
+    ] = None,
+    poses: Annotated[
+        Poses,
+        typer.Option(
+            help="auto: the log's poses; identity: none; lidar-odometry: estimate by ICP.",
+            rich_help_panel="Input",
+        ),
+    ] = Poses.auto,
+    nominal_rate: Annotated[
+        float | None,
+        typer.Option(
+            help="Accept logs without timestamps, numbering sweeps at this rate (Hz).",
+            rich_help_panel="Input",
+        ),
+    ] = None,
+    topic: Annotated[
+        str | None,
+        typer.Option(help="ROS/MCAP PointCloud2 topic (auto-detected).", rich_help_panel="Input"),
+    ] = None,
+    odometry_topic: Annotated[
+        str | None,
+        typer.Option(help="ROS/MCAP nav_msgs/Odometry topic for poses.", rich_help_panel="Input"),
+    ] = None,
+    fixed_frame: Annotated[
+        str | None,
+        typer.Option(help="tf frame that poses are expressed in (auto).", rich_help_panel="Input"),
+    ] = None,
+    lidars: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--lidar", help="Waymo lidar to use (repeatable; all by default).", rich_help_panel="Input"
+        ),
+    ] = None,
+    returns: Annotated[
+        Returns, typer.Option(help="Waymo range-image returns.", rich_help_panel="Input")
+    ] = Returns.first,
+    pose_file: Annotated[
+        Path | None,
+        typer.Option(help="KITTI-format pose file for PCD/PLY folders.", rich_help_panel="Input"),
+    ] = None,
+    on_error: Annotated[
+        OnError,
+        typer.Option(
+            help="skip: drop bad frames and go on; stop: stop at the first bad frame.",
+            rich_help_panel="Execution",
+        ),
+    ] = OnError.skip,
+    force: Annotated[
+        bool, typer.Option(help="Reconvert logs whose shard is up to date.", rich_help_panel="Execution")
+    ] = False,
+    workers: Annotated[
+        int, typer.Option(min=1, help="Worker processes (one log each).", rich_help_panel="Execution")
+    ] = 1,
+    executor: Annotated[
+        Executor, typer.Option(help="process pool here, or a Ray cluster.", rich_help_panel="Execution")
+    ] = Executor.process,
+    address: Annotated[
+        str | None,
+        typer.Option(help="Ray cluster address (with --executor ray).", rich_help_panel="Execution"),
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or per-log lines.")] = False,
+) -> None:
+    """Convert logs (KITTI, Waymo, ROS bags, MCAP, point-cloud folders) into grid shards."""
+    from gridgen.convert import ConvertOptions, summary
+    from gridgen.convert import convert as run_convert
+    from gridgen.sources.base import SourceOptions
+
+    config = _config(config_file, sets)
+    if address and executor is not Executor.ray:
+        _fail("--address is only used with --executor ray")
+    try:
+        source = SourceOptions(
+            poses=poses.value,
+            nominal_rate_hz=nominal_rate or 10.0,
+            allow_nominal_time=nominal_rate is not None,
+            pointcloud_topic=topic,
+            odometry_topic=odometry_topic,
+            fixed_frame=fixed_frame,
+            lidars=tuple(lidars or ()),
+            returns=returns.value,
+            pose_file=pose_file,
+        )
+        options = ConvertOptions(
+            output=output,
+            config=config,
+            source=source,
+            fmt=fmt,
+            store_measurements=store_measurements,
+            on_error=on_error.value,
+            force=force,
+            workers=workers,
+            executor=executor.value,
+            ray_address=address,
+        )
+    except ValueError as exc:
+        _fail(str(exc))
+
+    def show(result) -> None:
+        if quiet or as_json:
+            return
+        if result.status == "failed":
+            typer.secho(f"failed     {result.log}: {result.error}", fg=typer.colors.RED, err=True)
+            return
+        line = f"{result.status:<10} {result.log}: {result.frames} frames"
+        if result.status == "converted":
+            line += f" in {result.seconds:.1f} s ({result.frames / max(result.seconds, 1e-9):.0f} frames/s)"
+        typer.echo(line + (f" -> {result.shard}" if result.shard else ""))
+        for message in result.frame_errors:
+            typer.secho(f"  skipped  {message}", fg=typer.colors.YELLOW, err=True)
+
+    try:
+        results = run_convert(inputs, options, on_result=show, progress=not (quiet or as_json))
+    except GridgenError as exc:
+        _fail(str(exc))
+    report = summary(results)
+    if as_json:
+        typer.echo(json.dumps(report, indent=2))
+    elif not quiet:
+        typer.echo(
+            f"{report['converted']} converted, {report['up_to_date']} up to date, {report['failed']} failed; "
+            f"{len(report['frame_errors'])} frames skipped"
+        )
+    if report["failed"]:
+        raise typer.Exit(1)
+
+
+@app.command(rich_help_panel="Shards")
+def inspect(
+    shard: Annotated[Path, typer.Argument(help="A shard (.h5) written by `gridgen convert`.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+    verify: Annotated[
+        bool, typer.Option(help="Check schema, checksum and DST invariants; exit 1 on a bad shard.")
+    ] = False,
+    render: Annotated[
+        Path | None, typer.Option(help="Draw one frame (pignistic grid, boxes) as PNG.")
+    ] = None,
+    frame: Annotated[int, typer.Option(help="Frame to draw with --render (negative: from the end).")] = -1,
+    animate: Annotated[Path | None, typer.Option(help="Draw every frame as .gif or .mp4.")] = None,
+    fps: Annotated[float, typer.Option(min=0.1, help="Frames per second of --animate.")] = 10.0,
+) -> None:
+    """Summarise, verify or draw a shard."""
+    from gridgen import inspect as inspect_mod
+    from gridgen import render as render_mod
+
+    if not shard.exists():
+        _fail(f"{shard}: no such file")
+    try:
+        if verify:
+            result = inspect_mod.verify(shard)
+            if as_json:
+                typer.echo(
+                    json.dumps(
+                        {
+                            "path": result.path,
+                            "ok": result.ok,
+                            "checksum": result.checksum,
+                            "problems": result.problems,
+                        },
+                        indent=2,
+                    )
+                )
+            else:
+                for problem in result.problems:
+                    typer.secho(f"{shard}: {problem}", fg=typer.colors.RED, err=True)
+                if result.ok:
+                    typer.echo(f"{shard}: ok (checksum {result.checksum})")
+            if not result.ok:
+                raise typer.Exit(1)
+        else:
+            info = inspect_mod.summarize(shard)
+            typer.echo(json.dumps(info, indent=2) if as_json else inspect_mod.format_summary(info))
+        if render is not None:
+            typer.echo(f"wrote {render_mod.render_frame(shard, render, frame)}", err=as_json)
+        if animate is not None:
+            typer.echo(f"wrote {render_mod.render_animation(shard, animate, fps)}", err=as_json)
+    except GridgenError as exc:
+        _fail(str(exc), code=1)
+
+
+@app.command(rich_help_panel="Shards")
+def config(
+    config_file: ConfigOpt = None,
+    sets: SetOpt = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of TOML.")] = False,
+) -> None:
+    """Print the effective grid configuration (defaults, file and --set applied) as TOML."""
+    cfg = _config(config_file, sets)
+    typer.echo(json.dumps(cfg.to_dict(), indent=2) if as_json else cfg.to_toml())
+
+
+@app.command(rich_help_panel="Shards")
+def formats() -> None:
+    """List the log formats `gridgen convert` reads."""
+    from gridgen.sources import formats as list_formats
+    from gridgen.sources import source_class
+
+    for name in list_formats():
+        doc = (source_class(name).__doc__ or "").strip().splitlines()[0]
+        typer.echo(f"{name:<18} {doc}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(app())

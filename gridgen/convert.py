@@ -1,0 +1,375 @@
+"""Logs → shards: one task per log, resumable, and tolerant of bad frames.
+
+Each log becomes ``<output>/<log name>.h5``. A shard is written under a temporary name and renamed only when
+complete (see :mod:`gridgen.shards`), so a killed conversion never leaves a shard that looks finished. A
+shard records the identity of its source and the digest of its configuration; a rerun skips logs whose shard
+matches both (and whose checksum in ``manifest.json`` still holds) and converts the rest.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from gridgen.config import GridConfig
+from gridgen.errors import FrameError, GridgenError, ReaderError
+from gridgen.frame import Frame
+from gridgen.shards import SHARD_BOX_DTYPE, Shard, ShardWriter, partial_path
+from gridgen.sources import find_logs, source_class
+from gridgen.sources.base import LogSource, SourceOptions
+
+MANIFEST = "manifest.json"
+ON_ERROR = ("skip", "stop")
+EXECUTORS = ("process", "ray")
+
+
+@dataclass(frozen=True)
+class ConvertOptions:
+    """How logs are turned into shards (every ``gridgen convert`` flag lands here)."""
+
+    output: Path
+    config: GridConfig = field(default_factory=GridConfig)
+    source: SourceOptions = field(default_factory=SourceOptions)
+    fmt: str | None = None
+    store_measurements: bool = False
+    on_error: str = "skip"
+    force: bool = False
+    workers: int = 1
+    executor: str = "process"
+    ray_address: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.on_error not in ON_ERROR:
+            raise ValueError(f"on_error must be one of {ON_ERROR}, got {self.on_error!r}")
+        if self.executor not in EXECUTORS:
+            raise ValueError(f"executor must be one of {EXECUTORS}, got {self.executor!r}")
+        if self.workers < 1:
+            raise ValueError("workers must be >= 1")
+
+
+@dataclass
+class LogResult:
+    """What happened to one log."""
+
+    log: str
+    source: str
+    status: str  # converted | up-to-date | failed
+    shard: str | None = None
+    frames: int = 0
+    seconds: float = 0.0
+    frame_errors: list[str] = field(default_factory=list)
+    error: str | None = None
+    sha256: str | None = None
+
+
+@dataclass(frozen=True)
+class LogTask:
+    """A picklable description of one log to convert (what a worker process or Ray task receives)."""
+
+    fmt: str
+    path: str
+    name: str
+
+
+def convert(
+    inputs: Iterable[str | Path],
+    options: ConvertOptions,
+    on_result: Callable[[LogResult], None] | None = None,
+    progress: bool = True,
+) -> list[LogResult]:
+    """Convert every log found under ``inputs``; returns one result per log, in input order.
+
+    ``on_result`` is called as each log finishes (the CLI prints a line per log from it).
+    """
+    unreadable: list[ReaderError] = []
+    logs = find_logs(list(inputs), options.source, options.fmt, errors=unreadable)
+    _refuse_name_clashes(logs)
+    options.output.mkdir(parents=True, exist_ok=True)
+    manifest = read_manifest(options.output)
+    tasks = [LogTask(log.format, str(log.path), log.name) for log in logs]
+    results: dict[str, LogResult] = {}
+    pending: list[LogTask] = []
+    for task, log in zip(tasks, logs, strict=True):
+        if not options.force and is_up_to_date(log, options, manifest):
+            result = LogResult(task.name, task.path, "up-to-date", str(shard_path(options.output, task.name)))
+            result.sha256 = manifest.get(task.name, {}).get("sha256")
+            results[task.name] = result
+            _report(result, manifest, options.output, on_result)
+        else:
+            pending.append(task)
+    for error in unreadable:
+        failed = LogResult(Path(error.path).name, error.path, "failed", error=str(error))
+        _report(failed, manifest, options.output, on_result)
+    frame_total = sum(len(log) for log in logs if log.name in {t.name for t in pending})
+    for result in _run(pending, options, frame_total, progress):
+        results[result.log] = result
+        _report(result, manifest, options.output, on_result)
+    failures = [LogResult(Path(e.path).name, e.path, "failed", error=str(e)) for e in unreadable]
+    return failures + [results[t.name] for t in tasks]
+
+
+def _report(result: LogResult, manifest: dict, output: Path, on_result: Callable | None) -> None:
+    if result.status == "converted":
+        manifest[result.log] = {"source": result.source, "sha256": result.sha256, "frames": result.frames}
+        write_manifest(output, manifest)
+    if on_result is not None:
+        on_result(result)
+
+
+def _run(
+    tasks: list[LogTask], options: ConvertOptions, frame_total: int, progress: bool
+) -> Iterator[LogResult]:
+    if not tasks:
+        return
+    if options.executor == "ray":
+        yield from _run_ray(tasks, options)
+        return
+    bar = _progress_bar(frame_total, progress)
+    try:
+        if options.workers == 1:
+            for task in tasks:
+                result = convert_task(task, options, bar.update if bar else None)
+                yield result
+                if result.status == "failed" and options.on_error == "stop":
+                    return
+            return
+        yield from _run_pool(tasks, options, bar)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _run_pool(tasks: list[LogTask], options: ConvertOptions, bar) -> Iterator[LogResult]:
+    """One process per worker, one task per log; a failed log under ``stop`` cancels the queued ones."""
+    ctx = get_context("spawn")
+    with ProcessPoolExecutor(options.workers, mp_context=ctx, initializer=_init_worker) as pool:
+        futures: dict[Future, LogTask] = {pool.submit(convert_task, t, options): t for t in tasks}
+        while futures:
+            done, _ = wait(futures, return_when=FIRST_COMPLETED)
+            for future in done:
+                task = futures.pop(future)
+                if future.cancelled():
+                    continue
+                try:
+                    result = future.result()
+                except Exception as exc:  # a worker died: report the log, keep the others
+                    result = LogResult(task.name, task.path, "failed", error=f"worker failed: {exc!r}")
+                if bar is not None:
+                    bar.update(result.frames)
+                yield result
+                if result.status == "failed" and options.on_error == "stop":
+                    for other in futures:
+                        other.cancel()
+
+
+def _init_worker() -> None:
+    """Keep each worker on one numba thread: parallelism comes from the pool."""
+    try:
+        import numba
+
+        numba.set_num_threads(1)
+    except (ImportError, ValueError):
+        pass
+
+
+def _run_ray(tasks: list[LogTask], options: ConvertOptions) -> Iterator[LogResult]:
+    """The same per-log tasks on a Ray cluster (``--executor ray``); shards go to a shared output path."""
+    try:
+        import ray
+    except ImportError:
+        raise GridgenError("--executor ray needs Ray: pip install 'gridgen[ray]'") from None
+    started_here = not ray.is_initialized()
+    if started_here:
+        ray.init(address=options.ray_address, include_dashboard=False, log_to_driver=False)
+    try:
+        remote = ray.remote(num_cpus=1)(convert_task)
+        refs = {remote.remote(task, options): task for task in tasks}
+        while refs:
+            done, _ = ray.wait(list(refs), num_returns=1)
+            task = refs.pop(done[0])
+            try:
+                yield ray.get(done[0])
+            except Exception as exc:  # a task or node died
+                yield LogResult(task.name, task.path, "failed", error=f"ray task failed: {exc!r}")
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def convert_task(
+    task: LogTask, options: ConvertOptions, advance: Callable[[int], object] | None = None
+) -> LogResult:
+    """Convert one log; never raises for bad input (the result says what went wrong)."""
+    start = time.perf_counter()
+    result = LogResult(task.name, task.path, "converted")
+    try:
+        log = source_class(task.fmt)(Path(task.path), options.source)
+        shard, frames = convert_log(log, options, result.frame_errors.append, advance)
+        result.shard, result.frames = str(shard), frames
+        result.sha256 = file_sha256(shard)
+    except (GridgenError, OSError, ValueError) as exc:
+        result.status, result.error = "failed", str(exc)
+    result.seconds = time.perf_counter() - start
+    return result
+
+
+def convert_log(
+    log: LogSource,
+    options: ConvertOptions,
+    record: Callable[[str], None] = lambda message: None,
+    advance: Callable[[int], object] | None = None,
+) -> tuple[Path, int]:
+    """Stream one log sweep by sweep into its shard; returns the shard path and the frame count.
+
+    Bad frames are recorded (``skip``) or raised (``stop``); a log with no good frame raises.
+    """
+    from gridgen.grid_builder import GridBuilder
+
+    def on_error(err: FrameError) -> None:
+        if options.on_error == "stop":
+            raise err
+        record(str(err))
+
+    builder = GridBuilder(options.config)
+    path = shard_path(options.output, log.name)
+    frames: Iterator[Frame] = log.frames(on_error)
+    pose_source = "log" if options.source.poses == "auto" else options.source.poses
+    if options.source.poses == "lidar-odometry":
+        from gridgen.odometry import estimate_poses
+
+        frames = estimate_poses(frames)
+    attrs = {
+        "pose_source": pose_source,
+        "source_identity": json.dumps(log.identity(), sort_keys=True),
+        "config_digest": options.config.digest(),
+        "store_measurements": options.store_measurements,
+    }
+    writer = ShardWriter(
+        path,
+        options.config,
+        log_name=log.name,
+        source_format=log.format,
+        source_path=str(log.path),
+        store_measurements=options.store_measurements,
+        attrs=attrs,
+    )
+    with writer:
+        for frame in frames:
+            step = builder.step(frame)
+            boxes = boxes_to_grid(frame.boxes, frame.sensor_pose, step.grid_pose)
+            writer.append(step.m_o, step.m_f, step.t_ns, step.grid_pose, step.labels, boxes)
+            if advance is not None:
+                advance(1)
+        if len(writer) == 0:
+            raise GridgenError(f"{log.path}: no usable frame in this log")
+        count = len(writer)
+    return path, count
+
+
+def boxes_to_grid(boxes: np.ndarray, sensor_pose: np.ndarray, grid_pose: np.ndarray) -> np.ndarray:
+    """Sensor-frame boxes → the shard's grid-frame box table fields (x, y, yaw moved; sizes kept)."""
+    if len(boxes) == 0:
+        return np.zeros(0, dtype=SHARD_BOX_DTYPE)
+    grid_from_sensor = np.linalg.inv(grid_pose) @ sensor_pose
+    rot, trans = grid_from_sensor[:3, :3], grid_from_sensor[:3, 3]
+    centres = np.stack([boxes["x"], boxes["y"], boxes["z"]], axis=1).astype(np.float64)
+    moved = centres @ rot.T + trans
+    heading = np.stack([np.cos(boxes["yaw"]), np.sin(boxes["yaw"]), np.zeros(len(boxes))], axis=1) @ rot.T
+    table = np.zeros(len(boxes), dtype=SHARD_BOX_DTYPE)
+    for name in ("track_id", "category", "length", "width", "speed_mps", "moving"):
+        table[name] = boxes[name]
+    table["x"], table["y"] = moved[:, 0], moved[:, 1]
+    table["yaw"] = np.arctan2(heading[:, 1], heading[:, 0])
+    return table
+
+
+def shard_path(output: Path, log_name: str) -> Path:
+    """Where the shard of ``log_name`` lives."""
+    return Path(output) / f"{log_name}.h5"
+
+
+def is_up_to_date(log: LogSource, options: ConvertOptions, manifest: dict) -> bool:
+    """Whether ``log`` already has a complete shard from the same source content and configuration."""
+    path = shard_path(options.output, log.name)
+    if not path.exists():
+        return False
+    try:
+        attrs = Shard(path).attrs
+    except (GridgenError, OSError):
+        return False
+    if attrs.get("config_digest") != options.config.digest():
+        return False
+    if attrs.get("source_identity") != json.dumps(log.identity(), sort_keys=True):
+        return False
+    if attrs.get("store_measurements", options.store_measurements) != options.store_measurements:
+        return False
+    recorded = manifest.get(log.name, {}).get("sha256")
+    return recorded is None or recorded == file_sha256(path)
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 of a file, read in 1 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def read_manifest(output: Path) -> dict:
+    """The output folder's manifest (log name → source, sha256, frames); empty when absent or unreadable."""
+    path = Path(output) / MANIFEST
+    try:
+        return json.loads(path.read_text())["logs"]
+    except (FileNotFoundError, json.JSONDecodeError, KeyError, TypeError):
+        return {}
+
+
+def write_manifest(output: Path, logs: dict) -> None:
+    """Write the manifest atomically (temporary file, then rename)."""
+    path = Path(output) / MANIFEST
+    tmp = partial_path(path)
+    tmp.write_text(
+        json.dumps({"format": "gridgen-manifest", "version": 1, "logs": logs}, indent=2, sort_keys=True)
+    )
+    os.replace(tmp, path)
+
+
+def _refuse_name_clashes(logs: list[LogSource]) -> None:
+    seen: dict[str, Path] = {}
+    for log in logs:
+        if log.name in seen:
+            raise GridgenError(
+                f"two logs would both be written as {log.name}.h5: {seen[log.name]} and {log.path}; "
+                "convert them into different --output folders"
+            )
+        seen[log.name] = log.path
+
+
+def _progress_bar(total: int, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, unit="sweep", desc="convert", dynamic_ncols=True, leave=False)
+
+
+def summary(results: list[LogResult]) -> dict:
+    """Counts and the list of skipped frames, for the CLI's closing lines and ``--json``."""
+    return {
+        "converted": sum(r.status == "converted" for r in results),
+        "up_to_date": sum(r.status == "up-to-date" for r in results),
+        "failed": sum(r.status == "failed" for r in results),
+        "frames": sum(r.frames for r in results),
+        "frame_errors": [e for r in results for e in r.frame_errors],
+        "logs": [asdict(r) for r in results],
+    }

@@ -1,0 +1,193 @@
+"""What is in a shard: a summary for people and machines, and a verification of format and invariants."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from gridgen.config import GridConfig
+from gridgen.convert import MANIFEST, file_sha256
+from gridgen.errors import GridgenError, ShardError
+from gridgen.shards import REQUIRED_ATTRS, SHARD_BOX_DTYPE, Shard
+
+# Cells are counted by their pignistic probability with the thresholds the Image Similarity metric uses.
+OCCUPIED_P = 0.85
+FREE_P = 0.20
+
+
+def pignistic_u8(masses: np.ndarray) -> np.ndarray:
+    """Pignistic probability P(O) = m_O + ½·m_Θ from uint8 (…, 2, H, W) masses."""
+    m = masses.astype(np.float32) / 255.0
+    return 0.5 * m[..., 0, :, :] + 0.5 * (1.0 - m[..., 1, :, :])
+
+
+def summarize(path: str | Path, block: int = 64) -> dict:
+    """Frames, duration, grid, cell-class fractions, boxes and configuration of one shard."""
+    with Shard(path) as shard:
+        n = len(shard)
+        counts = np.zeros(3, dtype=np.int64)
+        for start in range(0, n, block):
+            p = pignistic_u8(shard.masses(start, min(start + block, n)))
+            occupied = int((p >= OCCUPIED_P).sum())
+            free = int((p < FREE_P).sum())
+            counts += (occupied, free, p.size - occupied - free)
+        stamps = shard.timestamps_ns
+        boxes = shard.boxes
+        total = max(int(counts.sum()), 1)
+        return {
+            "path": str(shard.path),
+            "log_name": shard.log_name,
+            "source_format": shard.attrs["source_format"],
+            "source_path": shard.attrs["source_path"],
+            "frames": n,
+            "duration_s": float((stamps[-1] - stamps[0]) * 1e-9) if n > 1 else 0.0,
+            "grid_size": int(shard.attrs["grid_size"]),
+            "resolution_m": float(shard.attrs["resolution_m"]),
+            "frame_mode": shard.attrs["frame_mode"],
+            "pose_source": shard.attrs.get("pose_source", "log"),
+            "fractions": {
+                "occupied": counts[0] / total,
+                "free": counts[1] / total,
+                "unknown": counts[2] / total,
+            },
+            "boxes": int(len(boxes)),
+            "moving_boxes": int(boxes["moving"].sum()) if len(boxes) else 0,
+            "tracks": int(len(np.unique(boxes["track_id"]))) if len(boxes) else 0,
+            "has_measurements": shard.has_measurements,
+            "gridgen_version": shard.attrs["gridgen_version"],
+            "created_utc": shard.attrs["created_utc"],
+            "config": json.loads(shard.attrs["config"]),
+        }
+
+
+def format_summary(info: dict) -> str:
+    """The summary as aligned text lines."""
+    f = info["fractions"]
+    size = info["grid_size"]
+    lines = [
+        f"shard        {info['path']}",
+        f"log          {info['log_name']} ({info['source_format']}: {info['source_path']})",
+        f"frames       {info['frames']} over {info['duration_s']:.1f} s",
+        f"grid         {size} x {size} cells at {info['resolution_m']:.3f} m "
+        f"({size * info['resolution_m']:.1f} m square), frame mode {info['frame_mode']}",
+        f"poses        {info['pose_source']}",
+        f"cells        occupied {f['occupied']:.1%}  free {f['free']:.1%}  unknown {f['unknown']:.1%}"
+        f"  (P >= {OCCUPIED_P}, P < {FREE_P})",
+        f"boxes        {info['boxes']} ({info['moving_boxes']} moving) in {info['tracks']} tracks",
+        f"measurements {'stored' if info['has_measurements'] else 'not stored'}",
+        f"written by   gridgen {info['gridgen_version']} at {info['created_utc']}",
+        "config",
+    ]
+    for section, values in info["config"].items():
+        lines.append(f"  [{section}] " + ", ".join(f"{k}={v}" for k, v in values.items()))
+    return "\n".join(lines)
+
+
+@dataclass
+class Verification:
+    """The outcome of :func:`verify`: a list of problems, empty for a good shard."""
+
+    path: str
+    problems: list[str] = field(default_factory=list)
+    checksum: str = "not recorded"
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def verify(path: str | Path, block: int = 64) -> Verification:
+    """Check schema, checksum (against the folder's manifest) and DST invariants of a shard."""
+    path = Path(path)
+    report = Verification(str(path))
+    try:
+        shard = Shard(path)
+    except (ShardError, OSError, KeyError) as exc:
+        report.problems.append(f"cannot open as a shard: {exc}")
+        return report
+    with shard:
+        _check_schema(shard, report)
+        if report.ok:
+            _check_values(shard, report, block)
+    _check_checksum(path, shard.log_name, report)
+    return report
+
+
+def _check_schema(shard: Shard, report: Verification) -> None:
+    f = shard.file
+    problems = report.problems
+    missing = [k for k in REQUIRED_ATTRS if k not in shard.attrs]
+    if missing:
+        problems.append(f"missing attributes: {', '.join(missing)}")
+    for name in ("masses", "timestamps_ns", "poses"):
+        if name not in f:
+            problems.append(f"missing dataset {name!r}")
+    if problems:
+        return
+    n, size = len(shard), int(shard.attrs["grid_size"])
+    expect = {
+        "masses": ((n, 2, size, size), np.uint8),
+        "timestamps_ns": ((n,), np.int64),
+        "poses": ((n, 4, 4), np.float64),
+        "measurements": ((n, size, size), np.uint8),
+    }
+    for name, (shape, dtype) in expect.items():
+        if name not in f:
+            continue
+        ds = f[name]
+        if ds.shape != shape or ds.dtype != dtype:
+            problems.append(f"dataset {name!r} is {ds.dtype} {ds.shape}, expected {np.dtype(dtype)} {shape}")
+    if "n_frames" in shard.attrs and int(shard.attrs["n_frames"]) != n:
+        problems.append(f"attribute n_frames={shard.attrs['n_frames']} but masses holds {n} frames")
+    if "boxes" in f and f["boxes"].dtype != SHARD_BOX_DTYPE:
+        problems.append(f"boxes table has dtype {f['boxes'].dtype}, expected {SHARD_BOX_DTYPE}")
+    try:
+        GridConfig.from_json(shard.attrs["config"])
+    except (GridgenError, ValueError) as exc:
+        problems.append(f"config attribute is invalid: {exc}")
+
+
+def _check_values(shard: Shard, report: Verification, block: int) -> None:
+    problems = report.problems
+    n = len(shard)
+    for start in range(0, n, block):
+        masses = shard.masses(start, min(start + block, n)).astype(np.int16)
+        over = np.flatnonzero((masses[:, 0] + masses[:, 1] > 255).reshape(len(masses), -1).any(axis=1))
+        if len(over):
+            problems.append(f"frame {start + int(over[0])}: m_O + m_F > 1 in some cells")
+            break
+    stamps = shard.timestamps_ns
+    bad = np.flatnonzero(np.diff(stamps) <= 0)
+    if len(bad):
+        problems.append(f"frame {int(bad[0]) + 1}: timestamps do not increase")
+    poses = shard.poses
+    if not np.isfinite(poses).all():
+        problems.append("poses contain NaN or Inf")
+    else:
+        rot = poses[:, :3, :3]
+        err = np.abs(rot @ rot.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
+        if (err > 1e-4).any():
+            problems.append(f"frame {int(np.argmax(err))}: pose rotation is not orthonormal")
+    boxes = shard.boxes
+    if len(boxes) and ((boxes["frame"] < 0) | (boxes["frame"] >= n)).any():
+        problems.append("boxes refer to frames outside the shard")
+
+
+def _check_checksum(path: Path, log_name: str, report: Verification) -> None:
+    manifest = path.parent / MANIFEST
+    if not manifest.exists():
+        return
+    try:
+        recorded = json.loads(manifest.read_text())["logs"].get(log_name, {}).get("sha256")
+    except (json.JSONDecodeError, KeyError, AttributeError):
+        report.problems.append(f"{manifest} is unreadable")
+        return
+    if recorded is None:
+        return
+    actual = file_sha256(path)
+    report.checksum = "ok" if actual == recorded else "MISMATCH"
+    if actual != recorded:
+        report.problems.append(f"SHA-256 {actual[:12]}… differs from the manifest's {recorded[:12]}…")

@@ -1,0 +1,296 @@
+"""KITTI raw synced drives: velodyne sweeps, OXTS poses, timestamps and tracklets.
+
+A drive is ``<date>/<date>_drive_<NNNN>_sync/`` with ``velodyne_points/data/*.bin`` (float32 x, y, z,
+reflectance), ``velodyne_points/timestamps.txt``, ``oxts/data/*.txt`` (30 OXTS fields a line) and optionally
+``tracklet_labels.xml``; ``<date>/calib_imu_to_velo.txt`` holds the IMU→velodyne calibration. Poses follow
+pykitti: Mercator projection with the scale from the first latitude (R = 6378137 m), rotation
+Rz(yaw)·Ry(pitch)·Rx(roll), translations relative to the first packet.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from gridgen.errors import FrameError, ReaderError
+from gridgen.frame import BOX_DTYPE, Frame, empty_boxes, is_moving
+from gridgen.sources import register_source
+from gridgen.sources.base import LogSource, OnError, raise_error
+from gridgen.sources.kitti_tracklets import Tracklet, read_tracklets
+
+EARTH_RADIUS_M = 6378137.0
+N_OXTS_FIELDS = 30
+
+
+def read_velodyne_bin(path: Path, index: int) -> np.ndarray:
+    """One sweep as (N, 4) float32 with NaN/Inf points dropped; a bad file raises FrameError."""
+    size = path.stat().st_size
+    if size % 16:
+        raise FrameError(path, f"size {size} bytes is not a multiple of 16 (truncated sweep)", index)
+    points = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+    finite = np.isfinite(points).all(axis=1)
+    if not finite.all():
+        points = points[finite]
+    if len(points) == 0:
+        raise FrameError(path, "sweep has no valid points", index)
+    return points
+
+
+def parse_timestamp_ns(text: str) -> int:
+    """'2011-09-26 13:02:25.964389445' → nanoseconds since the epoch (UTC), keeping all nine digits."""
+    text = text.strip()
+    stamp, _, frac = text.partition(".")
+    base = _dt.datetime.strptime(stamp, "%Y-%m-%d %H:%M:%S").replace(tzinfo=_dt.timezone.utc)
+    return int(base.timestamp()) * 1_000_000_000 + int((frac + "000000000")[:9])
+
+
+def read_calibration(path: Path) -> dict[str, np.ndarray]:
+    """A KITTI calibration file: 'KEY: numbers' lines → float arrays (non-numeric lines kept out)."""
+    values: dict[str, np.ndarray] = {}
+    for line in path.read_text().splitlines():
+        key, sep, rest = line.partition(":")
+        if not sep:
+            continue
+        try:
+            values[key.strip()] = np.array([float(x) for x in rest.split()])
+        except ValueError:
+            continue
+    return values
+
+
+def imu_to_velo(calib_path: Path) -> np.ndarray:
+    """T_velo_imu (4×4) from ``calib_imu_to_velo.txt``."""
+    if not calib_path.exists():
+        raise ReaderError(calib_path, "calibration file is missing (it places the velodyne on the vehicle)")
+    calib = read_calibration(calib_path)
+    if "R" not in calib or "T" not in calib or calib["R"].size != 9 or calib["T"].size != 3:
+        raise ReaderError(calib_path, "expected 'R:' (9 numbers) and 'T:' (3 numbers) lines")
+    transform = np.eye(4)
+    transform[:3, :3] = calib["R"].reshape(3, 3)
+    transform[:3, 3] = calib["T"]
+    return transform
+
+
+def oxts_pose(fields: np.ndarray, scale: float) -> np.ndarray:
+    """T_world_imu (4×4) of one OXTS packet, unshifted (pykitti's Mercator projection)."""
+    lat, lon, alt, roll, pitch, yaw = fields[:6]
+    tx = scale * lon * np.pi * EARTH_RADIUS_M / 180.0
+    ty = scale * EARTH_RADIUS_M * np.log(np.tan((90.0 + lat) * np.pi / 360.0))
+    cr, sr = np.cos(roll), np.sin(roll)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    pose = np.eye(4)
+    pose[:3, :3] = rz @ ry @ rx
+    pose[:3, 3] = (tx, ty, alt)
+    return pose
+
+
+def read_oxts_fields(path: Path, index: int) -> np.ndarray:
+    """The 30 numbers of one OXTS file; a missing or unparsable file raises FrameError."""
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise FrameError(path, "OXTS file is missing", index) from None
+    try:
+        fields = np.array([float(x) for x in text.split()], dtype=np.float64)
+    except ValueError as exc:
+        raise FrameError(path, f"unparsable OXTS line: {exc}", index) from None
+    if fields.size != N_OXTS_FIELDS or not np.isfinite(fields[:6]).all():
+        raise FrameError(path, f"expected {N_OXTS_FIELDS} finite OXTS fields, got {fields.size}", index)
+    return fields
+
+
+@register_source
+class KittiRawDrive(LogSource):
+    """One KITTI raw synced drive."""
+
+    format = "kitti-raw"
+
+    def __init__(self, path: Path, options=None) -> None:
+        super().__init__(path, options)
+        self._velo_dir = self.path / "velodyne_points" / "data"
+        found = sorted(self._velo_dir.glob("*.bin"))
+        self._bins = [p for p in found if p.stem.isdigit()]
+        self._misnamed = [p for p in found if not p.stem.isdigit()]
+        if not self._bins:
+            raise ReaderError(self.path, "no velodyne_points/data/*.bin sweeps")
+        self._oxts_dir = self.path / "oxts" / "data"
+        if self.options.poses == "auto" and not self._oxts_dir.is_dir():
+            raise ReaderError(
+                self.path,
+                "drive has no oxts/ folder, so it has no poses; download the drive's oxts data, or pass "
+                "--poses identity (no ego-motion) or --poses lidar-odometry (ICP estimate)",
+            )
+
+    @classmethod
+    def detect(cls, path: Path) -> bool:
+        return (path / "velodyne_points" / "data").is_dir()
+
+    @classmethod
+    def find(cls, root: Path) -> list[Path]:
+        if root.is_file():
+            return []
+        if cls.detect(root):
+            return [root]
+        return sorted(p.parent.parent for p in root.rglob("velodyne_points/data") if p.is_dir())
+
+    def __len__(self) -> int:
+        return len(self._bins)
+
+    @property
+    def calib_path(self) -> Path:
+        return self.path.parent / "calib_imu_to_velo.txt"
+
+    def _timestamps(self) -> list[int] | None:
+        path = self.path / "velodyne_points" / "timestamps.txt"
+        if not path.exists():
+            if self.options.allow_nominal_time:
+                return None
+            raise ReaderError(
+                path, "missing; pass --nominal-rate to number the sweeps at a fixed rate instead"
+            )
+        stamps: list[int] = []
+        for line in path.read_text().splitlines():
+            if not line.strip():
+                continue
+            try:
+                stamps.append(parse_timestamp_ns(line))
+            except ValueError:
+                stamps.append(-1)
+        return stamps
+
+    def frames(self, on_error: OnError = raise_error) -> Iterator[Frame]:
+        poses = self._poses()
+        times = self._times()
+        boxes = self._boxes(poses, times)
+        for path in self._misnamed:
+            on_error(FrameError(path, "file name is not a frame number (expected e.g. 0000000000.bin)"))
+        last_t = None
+        for index, bin_path in enumerate(self._bins):
+            frame_no = int(bin_path.stem)
+            try:
+                t_ns = times[frame_no]
+                if isinstance(t_ns, FrameError):
+                    raise t_ns
+                if last_t is not None and t_ns <= last_t:
+                    raise FrameError(
+                        bin_path, f"timestamp {t_ns} ns does not increase (previous {last_t})", index
+                    )
+                pose = poses[frame_no]
+                if isinstance(pose, FrameError):
+                    raise pose
+                points = read_velodyne_bin(bin_path, index)
+            except FrameError as err:
+                on_error(err)
+                continue
+            last_t = t_ns
+            yield Frame(
+                t_ns=t_ns,
+                points=points,
+                sensor_pose=pose,
+                boxes=boxes.get(frame_no, empty_boxes()),
+                index=index,
+                source=str(bin_path),
+            )
+
+    def _times(self) -> dict[int, int | FrameError]:
+        """Timestamp of every sweep by frame number (nominal when allowed and the file is absent)."""
+        stamps = self._timestamps()
+        period_ns = int(round(1e9 / self.options.nominal_rate_hz))
+        times: dict[int, int | FrameError] = {}
+        for index, bin_path in enumerate(self._bins):
+            frame_no = int(bin_path.stem)
+            if stamps is None:
+                times[frame_no] = frame_no * period_ns
+            elif frame_no >= len(stamps) or stamps[frame_no] < 0:
+                times[frame_no] = FrameError(bin_path, "no valid timestamp for this sweep", index)
+            else:
+                times[frame_no] = stamps[frame_no]
+        return times
+
+    def _poses(self) -> dict[int, np.ndarray | FrameError]:
+        """Sensor pose of every sweep by frame number (OXTS files are small: read them all up front)."""
+        if self.options.poses != "auto":
+            return {int(b.stem): np.eye(4) for b in self._bins}
+        imu_from_velo = np.linalg.inv(imu_to_velo(self.calib_path))
+        poses: dict[int, np.ndarray | FrameError] = {}
+        scale = origin = None
+        for index, bin_path in enumerate(self._bins):
+            frame_no = int(bin_path.stem)
+            try:
+                fields = read_oxts_fields(self._oxts_dir / f"{bin_path.stem}.txt", index)
+            except FrameError as err:
+                poses[frame_no] = err
+                continue
+            if scale is None:
+                scale = np.cos(fields[0] * np.pi / 180.0)
+            imu_pose = oxts_pose(fields, scale)
+            if origin is None:
+                origin = imu_pose[:3, 3].copy()
+            imu_pose[:3, 3] -= origin
+            poses[frame_no] = imu_pose @ imu_from_velo
+        return poses
+
+    def _boxes(self, poses: dict, times: dict) -> dict[int, np.ndarray]:
+        path = self.path / "tracklet_labels.xml"
+        if not path.exists():
+            return {}
+        good_poses = {k: v for k, v in poses.items() if isinstance(v, np.ndarray)}
+        good_times = {k: v for k, v in times.items() if isinstance(v, int)}
+        return boxes_by_frame(read_tracklets(path), good_poses, good_times)
+
+
+def boxes_by_frame(
+    tracklets: list[Tracklet], poses: dict[int, np.ndarray], times_ns: dict[int, int]
+) -> dict[int, np.ndarray]:
+    """Tracklets → one BOX_DTYPE table per frame (velodyne frame), speeds from consecutive world positions.
+
+    A box's speed is the distance its centre moves in the world frame between its neighbouring frames
+    divided by their time difference, so ego motion does not count; ``moving`` follows :func:`is_moving`.
+    """
+    rows: dict[int, list[tuple]] = {}
+    for track in tracklets:
+        frames = list(track.frames)
+        centres = {}
+        for k, frame_no in enumerate(frames):
+            if frame_no in poses:
+                centres[frame_no] = poses[frame_no][:3, :3] @ track.poses[k, :3] + poses[frame_no][:3, 3]
+        for k, frame_no in enumerate(frames):
+            tx, ty, tz, _, _, rz = track.poses[k]
+            speed = _track_speed(frames, k, centres, times_ns)
+            category = track.category.lower().encode()
+            rows.setdefault(frame_no, []).append(
+                (
+                    track.track_id,
+                    category,
+                    tx,
+                    ty,
+                    tz + track.height / 2,
+                    track.length,
+                    track.width,
+                    track.height,
+                    rz,
+                    speed,
+                    is_moving(category, speed),
+                )
+            )
+    return {frame_no: np.array(entries, dtype=BOX_DTYPE) for frame_no, entries in rows.items()}
+
+
+def _track_speed(
+    frames: list[int], k: int, centres: dict[int, np.ndarray], times_ns: dict[int, int]
+) -> float:
+    """Central-difference speed (m/s) of a track at its k-th frame; 0 where it cannot be known."""
+    a, b = frames[max(k - 1, 0)], frames[min(k + 1, len(frames) - 1)]
+    if a == b or a not in centres or b not in centres or a not in times_ns or b not in times_ns:
+        return 0.0
+    dt = (times_ns[b] - times_ns[a]) * 1e-9
+    if dt <= 0:
+        return 0.0
+    return float(np.linalg.norm(centres[b][:2] - centres[a][:2]) / dt)

@@ -1,0 +1,41 @@
+"""Shared fixtures: the real-data folder beside the checkout and small synthetic KITTI drives."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def shared_data(*parts: str) -> Path:
+    """A path under ../shared/data, skipping the test cleanly when it is absent."""
+    path = SHARED_DATA.joinpath(*parts)
+    if not path.exists():
+        pytest.skip(f"real data not available: {path}")
+    return path
+
+
+@pytest.fixture(scope="session")
+def synth_kitti_root(tmp_path_factory) -> Path:
+    """Two short synthetic KITTI raw drives (written once per test session; treat as read-only)."""
+    from gridgen.synth import synthesize_kitti
+
+    root = tmp_path_factory.mktemp("synth_kitti")
+    synthesize_kitti(root, drives=2, frames=12, seed=7)
+    return root
+
+
+@pytest.fixture
+def kitti_copy(synth_kitti_root, tmp_path) -> Path:
+    """A private, writable copy of the synthetic drives, for tests that damage them."""
+    target = tmp_path / "logs"
+    shutil.copytree(synth_kitti_root, target)
+    return target
+
+
+def drive_dirs(root: Path) -> list[Path]:
+    """The ``*_drive_*_sync`` folders below ``root``, sorted."""
+    return sorted(p for p in root.rglob("*_drive_*_sync") if p.is_dir())
