@@ -211,14 +211,19 @@ def convert(
         typer.Option(help="Ray cluster address (with --executor ray).", rich_help_panel="Execution"),
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
-    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or per-log lines.")] = False,
+    quiet: Annotated[
+        bool, typer.Option("--quiet", "-q", help="No progress bar or per-log lines (failures still print).")
+    ] = False,
 ) -> None:
     """Convert logs (KITTI, Waymo, ROS bags, MCAP, point-cloud folders) into grid shards."""
     from gridgen.convert import ConvertOptions, summary
     from gridgen.convert import convert as run_convert
+    from gridgen.sources import formats as known_formats
     from gridgen.sources.base import SourceOptions
 
     config = _config(config_file, sets)
+    if fmt is not None and fmt not in known_formats():
+        _fail(f"--format {fmt!r} is not a known format; known: {', '.join(known_formats())}")
     if address and executor is not Executor.ray:
         _fail("--address is only used with --executor ray")
     try:
@@ -249,10 +254,10 @@ def convert(
         _fail(str(exc))
 
     def show(result) -> None:
-        if quiet or as_json:
-            return
-        if result.status == "failed":
+        if result.status == "failed":  # failures are printed even with --quiet or --json (on stderr)
             typer.secho(f"failed     {result.log}: {result.error}", fg=typer.colors.RED, err=True)
+            return
+        if quiet or as_json:
             return
         line = f"{result.status:<10} {result.log}: {result.frames} frames"
         if result.status == "converted":

@@ -62,7 +62,7 @@ class LogResult:
 
     log: str
     source: str
-    status: str  # converted | up-to-date | failed
+    status: str  # converted | up-to-date | failed | not-started
     shard: str | None = None
     frames: int = 0
     seconds: float = 0.0
@@ -114,7 +114,10 @@ def convert(
         results[result.log] = result
         _report(result, manifest, options.output, on_result)
     failures = [LogResult(Path(e.path).name, e.path, "failed", error=str(e)) for e in unreadable]
-    return failures + [results[t.name] for t in tasks]
+    not_started = "not started: an earlier log failed and --on-error is stop"
+    return failures + [
+        results.get(t.name) or LogResult(t.name, t.path, "not-started", error=not_started) for t in tasks
+    ]
 
 
 def _report(result: LogResult, manifest: dict, output: Path, on_result: Callable | None) -> None:
@@ -189,7 +192,11 @@ def _run_ray(tasks: list[LogTask], options: ConvertOptions) -> Iterator[LogResul
         raise GridgenError("--executor ray needs Ray: pip install 'gridgen[ray]'") from None
     started_here = not ray.is_initialized()
     if started_here:
-        ray.init(address=options.ray_address, include_dashboard=False, log_to_driver=False)
+        try:
+            ray.init(address=options.ray_address, include_dashboard=False, log_to_driver=False)
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            where = options.ray_address or "a new local instance"
+            raise GridgenError(f"cannot start or reach the Ray cluster at {where}: {exc}") from None
     try:
         remote = ray.remote(num_cpus=1)(convert_task)
         refs = {remote.remote(task, options): task for task in tasks}
@@ -243,10 +250,6 @@ def convert_log(
     path = shard_path(options.output, log.name)
     frames: Iterator[Frame] = log.frames(on_error)
     pose_source = "log" if options.source.poses == "auto" else options.source.poses
-    if options.source.poses == "lidar-odometry":
-        from gridgen.odometry import estimate_poses
-
-        frames = estimate_poses(frames)
     attrs = {
         "pose_source": pose_source,
         "source_identity": json.dumps(log.identity(), sort_keys=True),
@@ -369,6 +372,7 @@ def summary(results: list[LogResult]) -> dict:
         "converted": sum(r.status == "converted" for r in results),
         "up_to_date": sum(r.status == "up-to-date" for r in results),
         "failed": sum(r.status == "failed" for r in results),
+        "not_started": sum(r.status == "not-started" for r in results),
         "frames": sum(r.frames for r in results),
         "frame_errors": [e for r in results for e in r.frame_errors],
         "logs": [asdict(r) for r in results],

@@ -11,6 +11,7 @@ from gridgen.errors import ReaderError
 from gridgen.sources.base import LogSource, SourceOptions, raise_error
 
 _SOURCES: dict[str, type[LogSource]] = {}
+_BUILTIN_LOADED = False  # a reader imported directly registers itself first; the rest still load
 
 
 def register_source(cls: type[LogSource]) -> type[LogSource]:
@@ -78,8 +79,10 @@ def find_logs(
 
 def _load_builtin() -> None:
     """Import the built-in reader modules once, so that they register themselves."""
-    if _SOURCES:
+    global _BUILTIN_LOADED
+    if _BUILTIN_LOADED:
         return
+    _BUILTIN_LOADED = True
     import importlib
 
     for module in _BUILTIN:

@@ -62,9 +62,9 @@ class LogSource(ABC):
     """One log (a drive, a bag, a segment) of one format.
 
     Subclasses set ``format``, implement ``detect``/``find`` (class methods that recognise and list logs
-    under a path) and ``frames``. ``frames(on_error)`` yields good sweeps in time order; for a bad sweep it
-    builds a :class:`FrameError` naming the file, the frame and the problem and calls ``on_error`` with
-    it, which either raises (stop) or records it (skip) so that reading goes on with the next sweep.
+    under a path) and ``read_frames``. ``frames(on_error)`` yields good sweeps in time order; for a bad
+    sweep a reader builds a :class:`FrameError` naming the file, the frame and the problem and calls
+    ``on_error`` with it, which either raises (stop) or records it (skip) so that reading goes on.
     """
 
     format: ClassVar[str] = ""
@@ -96,9 +96,18 @@ class LogSource(ABC):
         ...
 
     @abstractmethod
-    def frames(self, on_error: OnError = raise_error) -> Iterator[Frame]:
-        """Sweeps in time order; bad sweeps go to ``on_error``."""
+    def read_frames(self, on_error: OnError = raise_error) -> Iterator[Frame]:
+        """Sweeps in time order with the log's own poses; bad sweeps go to ``on_error``."""
         ...
+
+    def frames(self, on_error: OnError = raise_error) -> Iterator[Frame]:
+        """Sweeps in time order; with ``poses="lidar-odometry"`` their poses are estimated by ICP."""
+        frames = self.read_frames(on_error)
+        if self.options.poses == "lidar-odometry":
+            from gridgen.odometry import estimate_poses
+
+            frames = estimate_poses(frames, on_error=on_error)
+        return frames
 
     def identity(self) -> dict[str, object]:
         """What identifies this log's content for resumption: path, sizes and modification times."""

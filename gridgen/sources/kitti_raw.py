@@ -50,7 +50,11 @@ def parse_timestamp_ns(text: str) -> int:
 def read_calibration(path: Path) -> dict[str, np.ndarray]:
     """A KITTI calibration file: 'KEY: numbers' lines → float arrays (non-numeric lines kept out)."""
     values: dict[str, np.ndarray] = {}
-    for line in path.read_text().splitlines():
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise ReaderError(path, "calibration file is not text") from None
+    for line in text.splitlines():
         key, sep, rest = line.partition(":")
         if not sep:
             continue
@@ -97,6 +101,8 @@ def read_oxts_fields(path: Path, index: int) -> np.ndarray:
         text = path.read_text()
     except FileNotFoundError:
         raise FrameError(path, "OXTS file is missing", index) from None
+    except UnicodeDecodeError:
+        raise FrameError(path, "OXTS file is not text", index) from None
     try:
         fields = np.array([float(x) for x in text.split()], dtype=np.float64)
     except ValueError as exc:
@@ -156,7 +162,7 @@ class KittiRawDrive(LogSource):
                 path, "missing; pass --nominal-rate to number the sweeps at a fixed rate instead"
             )
         stamps: list[int] = []
-        for line in path.read_text().splitlines():
+        for line in path.read_bytes().decode("utf-8", errors="replace").splitlines():
             if not line.strip():
                 continue
             try:
@@ -165,7 +171,7 @@ class KittiRawDrive(LogSource):
                 stamps.append(-1)
         return stamps
 
-    def frames(self, on_error: OnError = raise_error) -> Iterator[Frame]:
+    def read_frames(self, on_error: OnError = raise_error) -> Iterator[Frame]:
         poses = self._poses()
         times = self._times()
         boxes = self._boxes(poses, times)

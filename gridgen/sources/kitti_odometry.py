@@ -1,0 +1,252 @@
+"""KITTI odometry: ``sequences/NN/velodyne/*.bin`` with ``times.txt``, ``calib.txt`` and ``poses/NN.txt``.
+
+The ground-truth poses of the benchmark are poses of camera 0 in the frame of camera 0 at the first
+sweep. With ``Tr`` (velodyne to camera 0, from ``calib.txt``) the velodyne pose in the frame of the
+first velodyne sweep is ``inv(Tr) · P · Tr``: a z-up world whose origin is the first sweep's sensor.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from gridgen.errors import FrameError, ReaderError
+from gridgen.frame import Frame
+from gridgen.sources import register_source
+from gridgen.sources.base import LogSource, OnError, raise_error
+
+KITTI_POINT_BYTES = 16  # float32 x, y, z, reflectance
+
+
+def read_velodyne_bin(path: Path, index: int = 0) -> np.ndarray:
+    """The finite points of one KITTI ``.bin`` sweep as (N, 4) float32; a bad sweep raises FrameError."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise FrameError(path, f"cannot read sweep: {exc.strerror or exc}", frame=index) from None
+    if len(raw) % KITTI_POINT_BYTES:
+        raise FrameError(
+            path,
+            f"size {len(raw)} bytes is not a multiple of {KITTI_POINT_BYTES} (truncated sweep?)",
+            frame=index,
+        )
+    points = np.frombuffer(raw, dtype="<f4").reshape(-1, 4)
+    return finite_points(points, path, index)
+
+
+def finite_points(points: np.ndarray, path: Path | str, index: int) -> np.ndarray:
+    """Drop rows with NaN/Inf coordinates; an empty or all-invalid sweep raises FrameError."""
+    if len(points) == 0:
+        raise FrameError(path, "empty sweep (no points)", frame=index)
+    keep = np.isfinite(points[:, :3]).all(axis=1)
+    if not keep.any():
+        raise FrameError(path, f"all {len(points)} points are NaN/Inf", frame=index)
+    out = points if keep.all() else points[keep]
+    return np.ascontiguousarray(out, dtype=np.float32)
+
+
+def parse_pose_line(line: str) -> np.ndarray:
+    """A 4×4 pose from one KITTI pose line (12 numbers, a row-major 3×4 matrix); ValueError if malformed."""
+    fields = line.split()
+    if len(fields) != 12:
+        raise ValueError(f"expected 12 numbers, found {len(fields)}")
+    values = np.array([float(v) for v in fields], dtype=np.float64)
+    if not np.isfinite(values).all():
+        raise ValueError("non-finite value")
+    pose = np.eye(4)
+    pose[:3, :4] = values.reshape(3, 4)
+    return pose
+
+
+def read_pose_file(path: Path) -> list[np.ndarray | str]:
+    """Each line of a KITTI-format pose file: its 4×4 pose, or the problem with that line as a string."""
+    try:
+        lines = Path(path).read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ReaderError(path, f"cannot read pose file: {exc}") from None
+    while lines and not lines[-1].strip():
+        lines.pop()
+    out: list[np.ndarray | str] = []
+    for number, line in enumerate(lines, start=1):
+        try:
+            out.append(parse_pose_line(line))
+        except ValueError as exc:
+            out.append(f"bad pose on line {number} of {path}: {exc}")
+    return out
+
+
+def read_calib_tr(path: Path) -> np.ndarray:
+    """The 4×4 velodyne-to-camera-0 transform ``Tr`` of a KITTI odometry ``calib.txt``."""
+    try:
+        lines = Path(path).read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ReaderError(path, f"cannot read calibration: {exc}") from None
+    for line in lines:
+        key, _, rest = line.partition(":")
+        if key.strip() == "Tr":
+            try:
+                return parse_pose_line(rest)
+            except ValueError as exc:
+                raise ReaderError(path, f"bad Tr line: {exc}") from None
+    raise ReaderError(path, "no 'Tr:' (velodyne to camera 0) line")
+
+
+def velodyne_poses(camera_poses: np.ndarray, tr: np.ndarray) -> np.ndarray:
+    """Camera-0 poses (K, 4, 4) to velodyne poses in the first velodyne frame: ``inv(Tr) · P · Tr``."""
+    return np.linalg.inv(tr) @ camera_poses @ tr
+
+
+def read_times(path: Path) -> list[float | str]:
+    """Each line of a ``times.txt``: seconds as a float, or the problem with that line as a string."""
+    try:
+        lines = Path(path).read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ReaderError(path, f"cannot read timestamps: {exc}") from None
+    while lines and not lines[-1].strip():
+        lines.pop()
+    out: list[float | str] = []
+    for number, line in enumerate(lines, start=1):
+        try:
+            value = float(line.strip())
+        except ValueError:
+            out.append(f"bad timestamp {line.strip()!r} on line {number} of {path}")
+            continue
+        out.append(value if np.isfinite(value) else f"non-finite timestamp on line {number} of {path}")
+    return out
+
+
+def identity_with_file(identity: dict[str, object], extra: Path) -> dict[str, object]:
+    """A log identity extended by one more file (when it exists)."""
+    if not extra.is_file():
+        return identity
+    st = extra.stat()
+    return {
+        **identity,
+        "files": int(identity["files"]) + 1,
+        "bytes": int(identity["bytes"]) + st.st_size,
+        "mtime_ns": max(int(identity["mtime_ns"]), st.st_mtime_ns),
+    }
+
+
+@register_source
+class KittiOdometrySource(LogSource):
+    """One KITTI odometry sequence folder (``sequences/NN``)."""
+
+    format = "kitti-odometry"
+
+    @classmethod
+    def detect(cls, path: Path) -> bool:
+        """A folder with a ``velodyne/`` of ``.bin`` sweeps and a ``times.txt`` or ``calib.txt`` beside it."""
+        path = Path(path)
+        velodyne = path / "velodyne"
+        if not velodyne.is_dir() or not ((path / "times.txt").is_file() or (path / "calib.txt").is_file()):
+            return False
+        return any(p.suffix == ".bin" for p in velodyne.iterdir())
+
+    @classmethod
+    def find(cls, root: Path) -> list[Path]:
+        """The sequence itself, or every ``sequences/NN`` of a dataset root or of a ``sequences/`` folder."""
+        root = Path(root)
+        if not root.is_dir():
+            return []
+        if cls.detect(root):
+            return [root]
+        for base in (root / "sequences", root):
+            if base.is_dir():
+                found = sorted(p for p in base.iterdir() if p.is_dir() and cls.detect(p))
+                if found:
+                    return found
+        return []
+
+    @property
+    def sweeps(self) -> list[Path]:
+        """The ``.bin`` files of the sequence, sorted by name."""
+        return sorted(p for p in (self.path / "velodyne").iterdir() if p.suffix == ".bin")
+
+    def __len__(self) -> int:
+        return len(self.sweeps)
+
+    def identity(self) -> dict[str, object]:
+        """The sequence folder's files plus the pose file, which lives outside it."""
+        return identity_with_file(super().identity(), self.pose_file())
+
+    def pose_file(self) -> Path:
+        """Where this sequence's poses are: ``options.pose_file`` or ``<root>/poses/NN.txt``."""
+        if self.options.pose_file is not None:
+            return Path(self.options.pose_file)
+        return self.path.parent.parent / "poses" / f"{self.path.name}.txt"
+
+    def _poses(self) -> list[np.ndarray | str] | None:
+        """Per-sweep velodyne poses (or problems), or None when the identity is used for every sweep."""
+        if self.options.poses in ("identity", "lidar-odometry"):
+            return None
+        pose_path = self.pose_file()
+        if not pose_path.is_file():
+            raise ReaderError(
+                pose_path,
+                "no ground-truth poses for this sequence (only sequences 00-10 have them); "
+                "use poses='identity' or poses='lidar-odometry'",
+            )
+        tr = read_calib_tr(self.path / "calib.txt")
+        return [p if isinstance(p, str) else velodyne_poses(p, tr) for p in read_pose_file(pose_path)]
+
+    def _times(self, count: int) -> list[float | str]:
+        """Per-sweep timestamps in seconds (or problems); nominal ones only with allow_nominal_time."""
+        times_path = self.path / "times.txt"
+        if times_path.is_file():
+            return read_times(times_path)
+        if not self.options.allow_nominal_time:
+            raise ReaderError(
+                times_path, "no timestamps; pass allow_nominal_time to number sweeps at a nominal rate"
+            )
+        return [i / self.options.nominal_rate_hz for i in range(count)]
+
+    def read_frames(self, on_error: OnError = raise_error) -> Iterator[Frame]:
+        """Sweeps in order with their velodyne poses; bad sweeps go to ``on_error``."""
+        sweeps = self.sweeps
+        frames = self._read_frames(sweeps, self._poses(), self._times(len(sweeps)), on_error)
+        return frames
+
+    def _read_frames(
+        self,
+        sweeps: list[Path],
+        poses: list[np.ndarray | str] | None,
+        times: list[float | str],
+        on_error: OnError,
+    ) -> Iterator[Frame]:
+        last_t_ns: int | None = None
+        for index, sweep in enumerate(sweeps):
+            try:
+                t_ns = self._sweep_time(times, index, sweep, last_t_ns)
+                pose = self._sweep_pose(poses, index, sweep)
+                points = read_velodyne_bin(sweep, index)
+            except FrameError as err:
+                on_error(err)
+                continue
+            last_t_ns = t_ns
+            yield Frame(t_ns=t_ns, points=points, sensor_pose=pose, index=index, source=str(sweep))
+
+    def _sweep_time(self, times: list[float | str], index: int, sweep: Path, last_t_ns: int | None) -> int:
+        if index >= len(times):
+            raise FrameError(sweep, f"no timestamp (times.txt has only {len(times)} lines)", frame=index)
+        value = times[index]
+        if isinstance(value, str):
+            raise FrameError(sweep, value, frame=index)
+        t_ns = round(value * 1e9)
+        if last_t_ns is not None and t_ns <= last_t_ns:
+            raise FrameError(
+                sweep, f"timestamp {value:.6f} s does not increase (previous sweep later)", frame=index
+            )
+        return t_ns
+
+    def _sweep_pose(self, poses: list[np.ndarray | str] | None, index: int, sweep: Path) -> np.ndarray:
+        if poses is None:
+            return np.eye(4)
+        if index >= len(poses):
+            raise FrameError(sweep, f"no pose line (pose file has only {len(poses)} lines)", frame=index)
+        pose = poses[index]
+        if isinstance(pose, str):
+            raise FrameError(sweep, pose, frame=index)
+        return pose

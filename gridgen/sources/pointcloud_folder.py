@@ -1,0 +1,478 @@
+"""A folder of ``.pcd`` / ``.ply`` sweeps (sorted by name), with poses from a KITTI-format pose file.
+
+PCD (``ascii``, ``binary``, ``binary_compressed`` with LZF) and PLY (``ascii``,
+``binary_little_endian``, ``binary_big_endian``) are parsed natively with NumPy; open3d is not needed.
+
+Timestamps come from a ``times.txt`` in the folder (seconds, one line per sweep), else from numeric
+file names (``<seconds>.<fraction>`` or integer nanoseconds / microseconds / milliseconds), else — with
+``allow_nominal_time`` — from ``nominal_rate_hz``. Poses come from ``options.pose_file`` or a
+``poses.txt`` in the folder (12 numbers per line: the sensor's 3×4 pose in the world).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator
+from pathlib import Path
+
+import numba
+import numpy as np
+
+from gridgen.errors import FrameError, ReaderError
+from gridgen.frame import Frame
+from gridgen.sources import register_source
+from gridgen.sources.base import LogSource, OnError, raise_error
+from gridgen.sources.kitti_odometry import finite_points, identity_with_file, read_pose_file, read_times
+
+SUFFIXES = (".pcd", ".ply")
+INTENSITY_NAMES = ("intensity", "reflectance", "remission", "i")
+_PCD_TYPES = {
+    ("F", 4): "f4",
+    ("F", 8): "f8",
+    ("I", 1): "i1",
+    ("I", 2): "i2",
+    ("I", 4): "i4",
+    ("I", 8): "i8",
+    ("U", 1): "u1",
+    ("U", 2): "u2",
+    ("U", 4): "u4",
+    ("U", 8): "u8",
+}
+_PLY_TYPES = {
+    "char": "i1",
+    "uchar": "u1",
+    "short": "i2",
+    "ushort": "u2",
+    "int": "i4",
+    "uint": "u4",
+    "float": "f4",
+    "double": "f8",
+    "int8": "i1",
+    "uint8": "u1",
+    "int16": "i2",
+    "uint16": "u2",
+    "int32": "i4",
+    "uint32": "u4",
+    "float32": "f4",
+    "float64": "f8",
+}
+
+
+# ------------------------------------------------------------------------------------------------- LZF
+
+
+@numba.njit(cache=True, nogil=True)
+def _lzf_kernel(src: np.ndarray, out: np.ndarray) -> int:
+    """Decompress LZF ``src`` into ``out``; the number of bytes written, or -1 (overrun) / -2 (bad reference)
+    / -3 (truncated input)."""
+    ip = 0
+    op = 0
+    n_in = src.shape[0]
+    n_out = out.shape[0]
+    while ip < n_in:
+        ctrl = np.int64(src[ip])
+        ip += 1
+        if ctrl < 32:
+            run = ctrl + 1
+            if ip + run > n_in:
+                return -3
+            if op + run > n_out:
+                return -1
+            for k in range(run):
+                out[op + k] = src[ip + k]
+            ip += run
+            op += run
+        else:
+            length = ctrl >> 5
+            if length == 7:
+                if ip >= n_in:
+                    return -3
+                length += np.int64(src[ip])
+                ip += 1
+            if ip >= n_in:
+                return -3
+            ref = op - ((ctrl & 0x1F) << 8) - np.int64(src[ip]) - 1
+            ip += 1
+            length += 2
+            if ref < 0:
+                return -2
+            if op + length > n_out:
+                return -1
+            for k in range(length):  # byte by byte: the reference may overlap the output
+                out[op + k] = out[ref + k]
+            op += length
+    return op
+
+
+def lzf_decompress(data: bytes | memoryview, size: int) -> bytes:
+    """Decompress LZF ``data`` that must expand to exactly ``size`` bytes (ValueError otherwise)."""
+    out = np.empty(size, dtype=np.uint8)
+    written = _lzf_kernel(np.frombuffer(data, dtype=np.uint8), out)
+    problems = {-1: "output overrun", -2: "back-reference before the start", -3: "truncated input"}
+    if written < 0:
+        raise ValueError(f"corrupt LZF data: {problems[written]}")
+    if written != size:
+        raise ValueError(f"LZF data expands to {written} bytes, header says {size}")
+    return out.tobytes()
+
+
+# ------------------------------------------------------------------------------------------------- PCD
+
+
+def _columns_to_points(columns: dict[str, np.ndarray], path: Path, index: int) -> np.ndarray:
+    missing = [a for a in "xyz" if a not in columns]
+    if missing:
+        raise FrameError(path, f"no {'/'.join(missing)} field(s)", frame=index)
+    names = ["x", "y", "z"] + [next((n for n in INTENSITY_NAMES if n in columns), "")]
+    stacked = np.stack([columns[n].astype(np.float32) for n in names if n], axis=1)
+    return finite_points(stacked, path, index)
+
+
+def read_pcd(path: Path, index: int = 0) -> np.ndarray:
+    """The finite points of a PCD file as (N, 3|4) float32 (x, y, z[, intensity]); FrameError if bad."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise FrameError(path, f"cannot read: {exc.strerror or exc}", frame=index) from None
+    try:
+        columns = parse_pcd(raw)
+    except ValueError as exc:
+        raise FrameError(path, f"bad PCD: {exc}", frame=index) from None
+    return _columns_to_points(columns, path, index)
+
+
+def _pcd_header(raw: bytes) -> tuple[dict[str, list[str]], int]:
+    header: dict[str, list[str]] = {}
+    pos = 0
+    while True:
+        end = raw.find(b"\n", pos)
+        if end < 0:
+            raise ValueError("header has no DATA line")
+        try:
+            line = raw[pos:end].decode("ascii").strip()
+        except UnicodeDecodeError:
+            raise ValueError("header is not ASCII") from None
+        pos = end + 1
+        if not line or line.startswith("#"):
+            continue
+        key, *values = line.split()
+        header[key.upper()] = values
+        if key.upper() == "DATA":
+            return header, pos
+        if len(header) > 20:
+            raise ValueError("header has no DATA line")
+
+
+def _int_field(header: dict[str, list[str]], key: str) -> int:
+    try:
+        (value,) = header[key]
+        number = int(value)
+    except (KeyError, ValueError):
+        raise ValueError(f"bad or missing {key}") from None
+    if number < 0:
+        raise ValueError(f"negative {key}")
+    return number
+
+
+def parse_pcd(raw: bytes) -> dict[str, np.ndarray]:
+    """Field name → values (first element of each field) of a PCD file's bytes (ValueError if malformed)."""
+    header, start = _pcd_header(raw)
+    fields = header.get("FIELDS", [])
+    sizes = header.get("SIZE", [])
+    types = header.get("TYPE", [])
+    counts = header.get("COUNT", ["1"] * len(fields))
+    if not fields or not (len(fields) == len(sizes) == len(types) == len(counts)):
+        raise ValueError("FIELDS, SIZE, TYPE and COUNT disagree in length")
+    try:
+        dtypes = [_PCD_TYPES[(t.upper(), int(s))] for t, s in zip(types, sizes, strict=True)]
+        counts_n = [int(c) for c in counts]
+    except (KeyError, ValueError):
+        raise ValueError(f"unsupported TYPE/SIZE {list(zip(types, sizes, strict=True))}") from None
+    if any(c < 1 for c in counts_n):
+        raise ValueError("COUNT must be >= 1")
+    width, height, points = (
+        _int_field(header, "WIDTH"),
+        _int_field(header, "HEIGHT"),
+        _int_field(header, "POINTS"),
+    )
+    if width * height != points:
+        raise ValueError(f"POINTS {points} != WIDTH {width} × HEIGHT {height}")
+    mode = (header["DATA"] or [""])[0].lower()
+    body = raw[start:]
+    names = [f if f != "_" else f"_pad{i}" for i, f in enumerate(fields)]
+    if mode == "ascii":
+        return _pcd_ascii(body, names, counts_n, points)
+    if mode == "binary":
+        dtype = np.dtype([(n, "<" + d, (c,)) for n, d, c in zip(names, dtypes, counts_n, strict=True)])
+        if len(body) < dtype.itemsize * points:
+            raise ValueError(f"binary data holds {len(body) // max(dtype.itemsize, 1)} of {points} points")
+        table = np.frombuffer(body, dtype=dtype, count=points)
+        return {n: table[n][:, 0] for n in names}
+    if mode == "binary_compressed":
+        return _pcd_compressed(body, names, dtypes, counts_n, points)
+    raise ValueError(f"unknown DATA format {mode!r}")
+
+
+def _pcd_ascii(body: bytes, names: list[str], counts: list[int], points: int) -> dict[str, np.ndarray]:
+    try:
+        values = np.array(body.split(), dtype=np.float64)
+    except ValueError:
+        raise ValueError("ascii data holds a non-number") from None
+    width = sum(counts)
+    if values.size != width * points:
+        raise ValueError(f"ascii data holds {values.size} numbers, expected {points} points × {width}")
+    table = values.reshape(points, width)
+    offsets = np.cumsum([0] + counts[:-1])
+    return {n: table[:, o] for n, o in zip(names, offsets, strict=True)}
+
+
+def _pcd_compressed(
+    body: bytes, names: list[str], dtypes: list[str], counts: list[int], points: int
+) -> dict[str, np.ndarray]:
+    if len(body) < 8:
+        raise ValueError("binary_compressed data has no size header")
+    compressed, uncompressed = np.frombuffer(body[:8], dtype="<u4")
+    if len(body) < 8 + int(compressed):
+        raise ValueError(f"compressed data holds {len(body) - 8} of {compressed} bytes")
+    sizes = [np.dtype(d).itemsize * c for d, c in zip(dtypes, counts, strict=True)]
+    if int(uncompressed) != sum(sizes) * points:
+        raise ValueError(f"uncompressed size {uncompressed} != {points} points × {sum(sizes)} bytes")
+    data = lzf_decompress(body[8 : 8 + int(compressed)], int(uncompressed)) if uncompressed else b""
+    out: dict[str, np.ndarray] = {}
+    offset = 0
+    # column-major: all values of one field, then all of the next
+    for n, d, c, s in zip(names, dtypes, counts, sizes, strict=True):
+        column = np.frombuffer(data, dtype="<" + d, count=points * c, offset=offset).reshape(points, c)
+        out[n] = column[:, 0]
+        offset += s * points
+    return out
+
+
+# ------------------------------------------------------------------------------------------------- PLY
+
+
+def read_ply(path: Path, index: int = 0) -> np.ndarray:
+    """The finite vertices of a PLY file as (N, 3|4) float32 (x, y, z[, intensity]); FrameError if bad."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise FrameError(path, f"cannot read: {exc.strerror or exc}", frame=index) from None
+    try:
+        columns = parse_ply(raw)
+    except ValueError as exc:
+        raise FrameError(path, f"bad PLY: {exc}", frame=index) from None
+    return _columns_to_points(columns, path, index)
+
+
+def parse_ply(raw: bytes) -> dict[str, np.ndarray]:
+    """Property name → values of the ``vertex`` element of a PLY file's bytes (ValueError if malformed)."""
+    match = re.search(rb"end_header\r?\n", raw[:65536])
+    if not raw.startswith(b"ply") or match is None:
+        raise ValueError("not a PLY file (no 'ply' magic or no end_header)")
+    try:
+        lines = raw[: match.start()].decode("ascii").splitlines()[1:]
+    except UnicodeDecodeError:
+        raise ValueError("header is not ASCII") from None
+    body = raw[match.end() :]
+    fmt = None
+    elements: list[
+        tuple[str, int, list[tuple[str, str | None]]]
+    ] = []  # name, count, [(prop, type|None=list)]
+    for line in lines:
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "format" and len(words) >= 2:
+            fmt = words[1]
+        elif words[0] == "element" and len(words) == 3:
+            try:
+                elements.append((words[1], int(words[2]), []))
+            except ValueError:
+                raise ValueError(f"bad element count {words[2]!r}") from None
+        elif words[0] == "property" and elements:
+            if len(words) == 3 and words[1] in _PLY_TYPES:
+                elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
+            elif len(words) == 5 and words[1] == "list":
+                elements[-1][2].append((words[4], None))
+            else:
+                raise ValueError(f"bad property line {line!r}")
+        else:
+            raise ValueError(f"unexpected header line {line!r}")
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise ValueError(f"unsupported format {fmt!r}")
+    names = [e[0] for e in elements]
+    if "vertex" not in names:
+        raise ValueError("no vertex element")
+    if fmt == "ascii":
+        return _ply_ascii(body, elements)
+    return _ply_binary(body, elements, "<" if fmt == "binary_little_endian" else ">")
+
+
+def _ply_ascii(body: bytes, elements) -> dict[str, np.ndarray]:
+    lines = body.splitlines()
+    row = 0
+    for name, count, props in elements:
+        if count < 0 or row + count > len(lines):
+            raise ValueError(f"element {name} needs {count} lines, {len(lines) - row} remain")
+        if name != "vertex":
+            row += count
+            continue
+        if any(t is None for _, t in props):
+            raise ValueError("list properties in the vertex element are not supported")
+        try:
+            table = np.array(b" ".join(lines[row : row + count]).split(), dtype=np.float64)
+        except ValueError:
+            raise ValueError("vertex data holds a non-number") from None
+        if table.size != count * len(props):
+            raise ValueError(f"vertex data holds {table.size} numbers, expected {count} × {len(props)}")
+        table = table.reshape(count, len(props))
+        return {p: table[:, i] for i, (p, _) in enumerate(props)}
+    raise ValueError("no vertex element")
+
+
+def _ply_binary(body: bytes, elements, order: str) -> dict[str, np.ndarray]:
+    offset = 0
+    for name, count, props in elements:
+        if any(t is None for _, t in props):
+            raise ValueError(
+                f"list properties in element {name} before/inside the vertices are not supported"
+            )
+        dtype = np.dtype([(p, order + t) for p, t in props])
+        need = dtype.itemsize * count
+        if count < 0 or offset + need > len(body):
+            raise ValueError(f"element {name}: data holds {len(body) - offset} of {need} bytes")
+        if name == "vertex":
+            table = np.frombuffer(body, dtype=dtype, count=count, offset=offset)
+            return {p: table[p] for p, _ in props}
+        offset += need
+    raise ValueError("no vertex element")
+
+
+def read_cloud(path: Path, index: int = 0) -> np.ndarray:
+    """A ``.pcd`` or ``.ply`` sweep as (N, 3|4) float32 points."""
+    return read_pcd(path, index) if Path(path).suffix.lower() == ".pcd" else read_ply(path, index)
+
+
+# ---------------------------------------------------------------------------------------------- reader
+
+
+def stem_time_ns(stem: str) -> int | None:
+    """A timestamp in nanoseconds read from a file name, or None when the name is no timestamp.
+
+    ``<seconds>.<fraction>`` → seconds; integers of 18-19 digits → ns, 15-17 → µs, 12-14 → ms.
+    """
+    if re.fullmatch(r"\d+\.\d+", stem):
+        whole, frac = stem.split(".")
+        return int(whole) * 1_000_000_000 + int((frac + "000000000")[:9])
+    if re.fullmatch(r"\d+", stem):
+        digits = len(stem)
+        if 18 <= digits <= 19:
+            return int(stem)
+        if 15 <= digits <= 17:
+            return int(stem) * 1000
+        if 12 <= digits <= 14:
+            return int(stem) * 1_000_000
+    return None
+
+
+@register_source
+class PointCloudFolderSource(LogSource):
+    """One folder of PCD/PLY sweeps."""
+
+    format = "pointcloud-folder"
+
+    @classmethod
+    def detect(cls, path: Path) -> bool:
+        """A folder holding at least one ``.pcd`` or ``.ply`` file."""
+        path = Path(path)
+        return path.is_dir() and any(p.suffix.lower() in SUFFIXES and p.is_file() for p in path.iterdir())
+
+    @classmethod
+    def find(cls, root: Path) -> list[Path]:
+        """The folder itself, or every such folder below it."""
+        root = Path(root)
+        if not root.is_dir():
+            return []
+        if cls.detect(root):
+            return [root]
+        return sorted(p for p in root.rglob("*") if p.is_dir() and cls.detect(p))
+
+    @property
+    def sweeps(self) -> list[Path]:
+        """The cloud files, sorted by name."""
+        return sorted(p for p in self.path.iterdir() if p.suffix.lower() in SUFFIXES and p.is_file())
+
+    def __len__(self) -> int:
+        return len(self.sweeps)
+
+    def identity(self) -> dict[str, object]:
+        """The folder's files plus ``options.pose_file`` when that lies outside it."""
+        identity = super().identity()
+        pose_file = self.options.pose_file
+        if pose_file is None or Path(pose_file).resolve().parent == self.path.resolve():
+            return identity
+        return identity_with_file(identity, Path(pose_file))
+
+    def _times(self, sweeps: list[Path]) -> list[int | str]:
+        times_path = self.path / "times.txt"
+        if times_path.is_file():
+            return [v if isinstance(v, str) else round(v * 1e9) for v in read_times(times_path)]
+        from_names = [stem_time_ns(p.stem) for p in sweeps]
+        if sweeps and all(t is not None for t in from_names):
+            return from_names
+        if not self.options.allow_nominal_time:
+            raise ReaderError(
+                self.path,
+                "no timestamps (no times.txt, file names are not timestamps); "
+                "pass allow_nominal_time to number sweeps at a nominal rate",
+            )
+        return [round(i * 1e9 / self.options.nominal_rate_hz) for i in range(len(sweeps))]
+
+    def _poses(self) -> list[np.ndarray | str] | None:
+        if self.options.poses != "auto":
+            return None
+        pose_path = (
+            Path(self.options.pose_file) if self.options.pose_file is not None else self.path / "poses.txt"
+        )
+        if not pose_path.is_file():
+            raise ReaderError(
+                pose_path,
+                "no pose file; pass pose_file (KITTI format), or use poses='identity' "
+                "or poses='lidar-odometry'",
+            )
+        return read_pose_file(pose_path)
+
+    def read_frames(self, on_error: OnError = raise_error) -> Iterator[Frame]:
+        """Sweeps in name order; bad sweeps go to ``on_error``."""
+        sweeps = self.sweeps
+        frames = self._read_frames(sweeps, self._times(sweeps), self._poses(), on_error)
+        return frames
+
+    def _read_frames(self, sweeps, times, poses, on_error) -> Iterator[Frame]:
+        last: int | None = None
+        for index, sweep in enumerate(sweeps):
+            try:
+                if index >= len(times):
+                    raise FrameError(
+                        sweep, f"no timestamp (times.txt has only {len(times)} lines)", frame=index
+                    )
+                if isinstance(times[index], str):
+                    raise FrameError(sweep, times[index], frame=index)
+                t_ns = int(times[index])
+                if last is not None and t_ns <= last:
+                    raise FrameError(sweep, "timestamp does not increase", frame=index)
+                pose = np.eye(4)
+                if poses is not None:
+                    if index >= len(poses):
+                        raise FrameError(
+                            sweep, f"no pose line (pose file has only {len(poses)} lines)", frame=index
+                        )
+                    if isinstance(poses[index], str):
+                        raise FrameError(sweep, poses[index], frame=index)
+                    pose = poses[index]
+                points = read_cloud(sweep, index)
+            except FrameError as err:
+                on_error(err)
+                continue
+            last = t_ns
+            yield Frame(t_ns=t_ns, points=points, sensor_pose=pose, index=index, source=str(sweep))

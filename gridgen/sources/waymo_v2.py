@@ -1,0 +1,573 @@
+"""Waymo Open Dataset v2: one segment's Parquet components, read with pyarrow (no TensorFlow).
+
+Layout: ``<root>/<component>/<segment>.parquet`` with the components ``lidar`` (range images),
+``lidar_calibration`` (extrinsics, beam inclinations), ``vehicle_pose``, ``lidar_box`` and, when
+present, ``lidar_pose`` (the TOP lidar's per-pixel vehicle poses, used to undo its rolling shutter).
+Columns are named as the v2 schema flattens them (``key.frame_timestamp_micros``,
+``[LiDARComponent].range_image_return1.values`` …).
+
+The sweep's sensor frame is the TOP lidar's frame (its height above the ground is what the ground
+settings assume); points of the other lidars and the boxes (vehicle frame in the dataset) are moved
+into it, and ``sensor_pose`` is ``world_from_vehicle · vehicle_from_top``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numba
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from gridgen.errors import FrameError, ReaderError
+from gridgen.frame import Frame, empty_boxes, is_moving
+from gridgen.sources import register_source
+from gridgen.sources.base import LogSource, OnError, raise_error
+
+LASER_NAMES = {1: "TOP", 2: "FRONT", 3: "SIDE_LEFT", 4: "SIDE_RIGHT", 5: "REAR"}
+LASER_IDS = {name: number for number, name in LASER_NAMES.items()}
+TOP = 1
+BOX_CATEGORIES = {0: b"unknown", 1: b"vehicle", 2: b"pedestrian", 3: b"sign", 4: b"cyclist"}
+
+COMPONENTS = ("lidar", "lidar_calibration", "vehicle_pose", "lidar_box", "lidar_pose")
+KEY_SEGMENT = "key.segment_context_name"
+KEY_TIME = "key.frame_timestamp_micros"
+KEY_LASER = "key.laser_name"
+KEY_OBJECT = "key.laser_object_id"
+LIDAR = "[LiDARComponent]"
+CALIB = "[LiDARCalibrationComponent]"
+POSE = "[VehiclePoseComponent]"
+BOX = "[LiDARBoxComponent]"
+POSE_IMAGE = "[LiDARPoseComponent]"
+
+
+@dataclass(frozen=True)
+class LaserCalibration:
+    """One lidar's calibration: ``extrinsic`` (lidar to vehicle, 4×4) and per-row ``inclinations``
+    (radians, row 0 = top row of the range image), or None to derive them from min/max."""
+
+    extrinsic: np.ndarray
+    inclination_min: float
+    inclination_max: float
+    inclinations: np.ndarray | None
+
+    def row_inclinations(self, height: int) -> np.ndarray:
+        """Inclination of each range-image row, top row first."""
+        if self.inclinations is not None:
+            if len(self.inclinations) != height:
+                raise ValueError(
+                    f"{len(self.inclinations)} beam inclinations for a range image of {height} rows"
+                )
+            ascending = np.asarray(self.inclinations, dtype=np.float64)
+        else:
+            ratios = (np.arange(height) + 0.5) / height
+            ascending = self.inclination_min + ratios * (self.inclination_max - self.inclination_min)
+        return ascending[::-1].copy()
+
+
+def range_image_to_points(
+    range_image: np.ndarray,
+    calibration: LaserCalibration,
+    out_from_vehicle: np.ndarray | None = None,
+    pixel_pose: np.ndarray | None = None,
+    frame_pose: np.ndarray | None = None,
+) -> np.ndarray:
+    """The returns of one (H, W, ≥2) range image as (N, 4) float32 x, y, z, intensity.
+
+    Points land in the vehicle frame, or in the frame ``out_from_vehicle`` maps the vehicle frame to.
+    Pixels with range ≤ 0 (no return) are dropped. With ``pixel_pose`` ((H, W, 6) roll, pitch, yaw,
+    x, y, z: the vehicle pose in the world when each pixel was measured, as the TOP lidar records it)
+    and ``frame_pose`` (the frame's world-from-vehicle), each point is moved from the vehicle pose of
+    its own instant to the frame's, which undoes the rolling-shutter smear of a moving vehicle.
+    """
+    image = np.ascontiguousarray(range_image, dtype=np.float32)
+    if image.ndim != 3 or image.shape[2] < 2:
+        raise ValueError(f"range image must be (H, W, C>=2), got {image.shape}")
+    height, width = image.shape[:2]
+    extrinsic = np.asarray(calibration.extrinsic, dtype=np.float64)
+    out = np.eye(4) if out_from_vehicle is None else np.asarray(out_from_vehicle, dtype=np.float64)
+    if pixel_pose is None:
+        transforms = (out @ extrinsic)[None, None]
+    else:
+        if frame_pose is None:
+            raise ValueError("pixel poses need the frame pose")
+        if pixel_pose.shape != (height, width, 6):
+            raise ValueError(
+                f"pixel pose image {pixel_pose.shape} does not match the range image {image.shape}"
+            )
+        transforms = out @ rigid_inverse(frame_pose) @ pose_matrices(pixel_pose) @ extrinsic
+    inclination = calibration.row_inclinations(height)
+    azimuth = column_azimuths(width, extrinsic)
+    return _range_image_kernel(
+        image,
+        np.cos(inclination),
+        np.sin(inclination),
+        np.cos(azimuth),
+        np.sin(azimuth),
+        np.ascontiguousarray(transforms[..., :3, :]),
+    )
+
+
+def pose_matrices(pixel_pose: np.ndarray) -> np.ndarray:
+    """4×4 world-from-vehicle matrices of an (H, W, 6) roll, pitch, yaw, x, y, z image (3-2-1 Euler:
+    R = Rz(yaw) Ry(pitch) Rx(roll)); (1, W, 4, 4) when every row repeats the first, as it does when
+    the pose depends on the column (the firing time) only."""
+    poses = np.asarray(pixel_pose, dtype=np.float64)
+    if np.array_equal(poses, np.broadcast_to(poses[:1], poses.shape)):
+        poses = poses[:1]
+    roll, pitch, yaw = poses[..., 0], poses[..., 1], poses[..., 2]
+    cr, sr, cp, sp, cy, sy = (
+        np.cos(roll),
+        np.sin(roll),
+        np.cos(pitch),
+        np.sin(pitch),
+        np.cos(yaw),
+        np.sin(yaw),
+    )
+    out = np.zeros(poses.shape[:2] + (4, 4))
+    out[..., 0, 0] = cy * cp
+    out[..., 0, 1] = cy * sp * sr - sy * cr
+    out[..., 0, 2] = cy * sp * cr + sy * sr
+    out[..., 1, 0] = sy * cp
+    out[..., 1, 1] = sy * sp * sr + cy * cr
+    out[..., 1, 2] = sy * sp * cr - cy * sr
+    out[..., 2, 0] = -sp
+    out[..., 2, 1] = cp * sr
+    out[..., 2, 2] = cp * cr
+    out[..., :3, 3] = poses[..., 3:6]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def column_azimuths(width: int, extrinsic: np.ndarray) -> np.ndarray:
+    """Azimuth of each range-image column in the lidar frame: column 0 looks backwards (+π), turning
+    clockwise, corrected by the lidar's yaw on the vehicle so that the image is vehicle-aligned."""
+    yaw = np.arctan2(extrinsic[1, 0], extrinsic[0, 0])
+    ratios = (width - np.arange(width) - 0.5) / width
+    return (ratios * 2.0 - 1.0) * np.pi - yaw
+
+
+@numba.njit(cache=True, nogil=True)
+def _range_image_kernel(image, cos_inc, sin_inc, cos_az, sin_az, transforms):
+    """Points of the pixels with a return; ``transforms`` (1|H, 1|W, 3, 4) maps lidar to output per pixel."""
+    height, width = image.shape[0], image.shape[1]
+    per_row = transforms.shape[0] > 1
+    per_column = transforms.shape[1] > 1
+    count = 0
+    for r in range(height):
+        for c in range(width):
+            if image[r, c, 0] > 0.0:
+                count += 1
+    out = np.empty((count, 4), dtype=np.float32)
+    k = 0
+    for r in range(height):
+        ci = cos_inc[r]
+        si = sin_inc[r]
+        for c in range(width):
+            rng = image[r, c, 0]
+            if rng <= 0.0:
+                continue
+            x = rng * ci * cos_az[c]
+            y = rng * ci * sin_az[c]
+            z = rng * si
+            transform = transforms[r if per_row else 0, c if per_column else 0]
+            out[k, 0] = transform[0, 0] * x + transform[0, 1] * y + transform[0, 2] * z + transform[0, 3]
+            out[k, 1] = transform[1, 0] * x + transform[1, 1] * y + transform[1, 2] * z + transform[1, 3]
+            out[k, 2] = transform[2, 0] * x + transform[2, 1] * y + transform[2, 2] * z + transform[2, 3]
+            out[k, 3] = image[r, c, 1]
+            k += 1
+    return out
+
+
+def boxes_to_sensor(
+    centers: np.ndarray,
+    sizes: np.ndarray,
+    headings: np.ndarray,
+    speeds: np.ndarray,
+    types: np.ndarray,
+    ids: list[str],
+    sensor_from_vehicle: np.ndarray,
+) -> np.ndarray:
+    """Waymo boxes (vehicle frame) as a ``BOX_DTYPE`` table in the sensor frame, with speed and moving."""
+    boxes = empty_boxes(len(ids))
+    if not ids:
+        return boxes
+    moved = centers @ sensor_from_vehicle[:3, :3].T + sensor_from_vehicle[:3, 3]
+    yaw = np.arctan2(sensor_from_vehicle[1, 0], sensor_from_vehicle[0, 0])
+    boxes["track_id"] = [track_id(i) for i in ids]
+    boxes["category"] = [BOX_CATEGORIES.get(int(t), b"unknown") for t in types]
+    boxes["x"], boxes["y"], boxes["z"] = moved[:, 0], moved[:, 1], moved[:, 2]
+    boxes["length"], boxes["width"], boxes["height"] = sizes[:, 0], sizes[:, 1], sizes[:, 2]
+    boxes["yaw"] = np.angle(np.exp(1j * (headings + yaw)))
+    speed = np.hypot(np.nan_to_num(speeds[:, 0]), np.nan_to_num(speeds[:, 1]))
+    boxes["speed_mps"] = speed
+    boxes["moving"] = [is_moving(c, s) for c, s in zip(boxes["category"], speed, strict=True)]
+    return boxes
+
+
+def rigid_inverse(transform: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4×4 transform (rotation transposed), defined even for a corrupt matrix."""
+    out = np.eye(4)
+    out[:3, :3] = transform[:3, :3].T
+    out[:3, 3] = -out[:3, :3] @ transform[:3, 3]
+    return out
+
+
+def track_id(object_id: str) -> int:
+    """A stable int64 track id for a Waymo object id string."""
+    return int.from_bytes(hashlib.blake2b(object_id.encode(), digest_size=8).digest(), "little", signed=True)
+
+
+def read_vehicle_poses(path: Path) -> dict[int, np.ndarray]:
+    """``vehicle_pose`` component: frame timestamp (µs) → 4×4 world-from-vehicle transform."""
+    table = _read_table(path, None)
+    _require_columns(table, [KEY_TIME, f"{POSE}.world_from_vehicle.transform"], path)
+    times = table.column(KEY_TIME).to_numpy()
+    matrices = _fixed_list_matrix(table, f"{POSE}.world_from_vehicle.transform", 16, path)
+    return {int(t): m.reshape(4, 4) for t, m in zip(times, matrices, strict=True)}
+
+
+def read_lidar_calibration(path: Path) -> dict[int, LaserCalibration]:
+    """``lidar_calibration`` component: laser name number → its calibration."""
+    table = _read_table(path, None)
+    need = [
+        KEY_LASER,
+        f"{CALIB}.extrinsic.transform",
+        f"{CALIB}.beam_inclination.min",
+        f"{CALIB}.beam_inclination.max",
+    ]
+    _require_columns(table, need, path)
+    extrinsics = _fixed_list_matrix(table, need[1], 16, path)
+    values_column = f"{CALIB}.beam_inclination.values"
+    values = (
+        table.column(values_column).to_pylist()
+        if values_column in table.column_names
+        else [None] * len(table)
+    )
+    out: dict[int, LaserCalibration] = {}
+    for laser, extrinsic, low, high, inc in zip(
+        table.column(KEY_LASER).to_pylist(),
+        extrinsics,
+        table.column(need[2]).to_pylist(),
+        table.column(need[3]).to_pylist(),
+        values,
+        strict=True,
+    ):
+        out[int(laser)] = LaserCalibration(
+            extrinsic=extrinsic.reshape(4, 4),
+            inclination_min=float(low),
+            inclination_max=float(high),
+            inclinations=None if not inc else np.asarray(inc, dtype=np.float64),
+        )
+    return out
+
+
+def _read_table(path: Path, columns: list[str] | None) -> pa.Table:
+    try:
+        table = pq.read_table(path, columns=columns)
+    except (OSError, pa.ArrowException, KeyError) as exc:
+        raise ReaderError(path, f"cannot read Parquet component: {exc}") from None
+    return table
+
+
+def _require_columns(table: pa.Table, names: list[str], path: Path) -> None:
+    missing = [n for n in names if n not in table.column_names]
+    if missing:
+        raise ReaderError(path, f"missing v2 columns {missing}")
+
+
+def _fixed_list_matrix(table: pa.Table, name: str, size: int, path: Path) -> np.ndarray:
+    """A list column of ``size`` numbers per row as an (N, size) float64 array."""
+    rows = table.column(name).to_pylist()
+    try:
+        return np.array(rows, dtype=np.float64).reshape(len(rows), size)
+    except (ValueError, TypeError):
+        raise ReaderError(path, f"column {name} does not hold {size} numbers in every row") from None
+
+
+@register_source
+class WaymoV2Source(LogSource):
+    """One Waymo v2 segment; ``path`` is its ``lidar/<segment>.parquet``."""
+
+    format = "waymo-v2"
+
+    @classmethod
+    def detect(cls, path: Path) -> bool:
+        """A ``.parquet`` file in a folder named ``lidar`` with a ``lidar_calibration`` folder beside it."""
+        path = Path(path)
+        return (
+            path.is_file()
+            and path.suffix == ".parquet"
+            and path.parent.name == "lidar"
+            and (path.parent.parent / "lidar_calibration").is_dir()
+        )
+
+    @classmethod
+    def find(cls, root: Path) -> list[Path]:
+        """Every segment at or below ``root`` (a dataset root, a component folder or a component file)."""
+        root = Path(root)
+        if root.is_file():
+            if root.suffix != ".parquet" or root.parent.name not in COMPONENTS:
+                return []
+            lidar = root.parent.parent / "lidar" / root.name
+            return [lidar] if cls.detect(lidar) else []
+        if not root.is_dir():
+            return []
+        if root.name in COMPONENTS:
+            return sorted({p for f in root.glob("*.parquet") for p in cls.find(f)})
+        return sorted(p for p in root.rglob("*.parquet") if cls.detect(p))
+
+    @property
+    def segment(self) -> str:
+        """The segment name (``<segment>.parquet`` in each component folder)."""
+        return self.path.stem
+
+    def component(self, name: str) -> Path:
+        """Path of this segment's file of component ``name``."""
+        return self.path.parent.parent / name / self.path.name
+
+    def identity(self) -> dict[str, object]:
+        """Sizes and modification times of every component file of this segment."""
+        files = [self.component(c) for c in COMPONENTS if self.component(c).is_file()]
+        stats = [f.stat() for f in files]
+        return {
+            "path": str(self.path.resolve()),
+            "files": len(files),
+            "bytes": sum(s.st_size for s in stats),
+            "mtime_ns": max(s.st_mtime_ns for s in stats),
+        }
+
+    def wanted_lasers(self) -> set[int]:
+        """Laser name numbers to merge (``options.lidars``; all five when empty)."""
+        if not self.options.lidars:
+            return set(LASER_NAMES)
+        out = set()
+        for name in self.options.lidars:
+            key = name.upper()
+            if key not in LASER_IDS:
+                raise ReaderError(self.path, f"unknown Waymo lidar {name!r}; known: {', '.join(LASER_IDS)}")
+            out.add(LASER_IDS[key])
+        return out
+
+    def __len__(self) -> int:
+        try:
+            times = pq.read_table(self.path, columns=[KEY_TIME]).column(KEY_TIME).to_numpy()
+        except (OSError, pa.ArrowException) as exc:
+            raise ReaderError(self.path, f"cannot read lidar component: {exc}") from None
+        return len(np.unique(times))
+
+    def read_frames(self, on_error: OnError = raise_error) -> Iterator[Frame]:
+        """Sweeps in time order: every wanted lidar merged, in the TOP lidar's frame."""
+        lidar = LaserRows(self.path)
+        pixel_poses = (
+            LaserRows(self.component("lidar_pose")) if self.component("lidar_pose").is_file() else None
+        )
+        calib_path = self.component("lidar_calibration")
+        if not calib_path.is_file():
+            raise ReaderError(calib_path, "no lidar_calibration component for this segment")
+        calibrations = read_lidar_calibration(calib_path)
+        pose_path = self.component("vehicle_pose")
+        if self.options.poses == "auto" and not pose_path.is_file():
+            raise ReaderError(
+                pose_path, "no vehicle_pose component; use poses='identity' or poses='lidar-odometry'"
+            )
+        # the frame poses also serve to undo the TOP lidar's rolling shutter, whatever the pose mode
+        vehicle_poses = read_vehicle_poses(pose_path) if pose_path.is_file() else {}
+        reading = _SegmentReading(
+            self, lidar, pixel_poses, calibrations, vehicle_poses, self._boxes(), self.wanted_lasers()
+        )
+        frames = reading.frames(on_error)
+        return frames
+
+    def _boxes(self) -> dict[int, tuple] | None:
+        """Per frame timestamp: (centers, sizes, headings, speeds, types, ids) in the vehicle frame."""
+        path = self.component("lidar_box")
+        if not path.is_file():
+            return None
+        table = _read_table(path, None)
+        cols = (
+            [KEY_TIME, KEY_OBJECT, f"{BOX}.type"]
+            + [f"{BOX}.box.{part}.{axis}" for part in ("center", "size") for axis in "xyz"]
+            + [f"{BOX}.box.heading"]
+        )
+        _require_columns(table, cols, path)
+        times = table.column(KEY_TIME).to_numpy()
+
+        def number(name: str) -> np.ndarray:
+            if name not in table.column_names:
+                return np.zeros(len(times))
+            return table.column(name).to_numpy(zero_copy_only=False).astype(np.float64)
+
+        centers = np.stack([number(f"{BOX}.box.center.{a}") for a in "xyz"], axis=1)
+        sizes = np.stack([number(f"{BOX}.box.size.{a}") for a in "xyz"], axis=1)
+        headings = number(f"{BOX}.box.heading")
+        speeds = np.stack([number(f"{BOX}.speed.{a}") for a in "xyz"], axis=1)
+        types = table.column(f"{BOX}.type").to_numpy()
+        ids = table.column(KEY_OBJECT).to_pylist()
+        out: dict[int, tuple] = {}
+        for t in np.unique(times):
+            rows = np.flatnonzero(times == t)
+            out[int(t)] = (
+                centers[rows],
+                sizes[rows],
+                headings[rows],
+                speeds[rows],
+                types[rows],
+                [ids[i] for i in rows],
+            )
+        return out
+
+
+class LaserRows:
+    """Random access to the rows of a per-(frame, laser) component file, one row group in memory."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        try:
+            self.file = pq.ParquetFile(path)
+            keys = self.file.read(columns=[KEY_TIME, KEY_LASER])
+        except (OSError, pa.ArrowException, KeyError) as exc:
+            raise ReaderError(path, f"cannot read component: {exc}") from None
+        sizes = [self.file.metadata.row_group(i).num_rows for i in range(self.file.num_row_groups)]
+        groups = np.repeat(np.arange(len(sizes)), sizes)
+        rows = np.concatenate([np.arange(n) for n in sizes]) if sizes else np.zeros(0, int)
+        times = keys.column(KEY_TIME).to_numpy()
+        lasers = keys.column(KEY_LASER).to_numpy()
+        self.where = {
+            (int(t), int(laser)): (int(g), int(r))
+            for t, laser, g, r in zip(times, lasers, groups, rows, strict=True)
+        }
+        self._group: tuple[int, tuple[str, ...], pa.Table] | None = None
+
+    def times(self) -> list[int]:
+        """Frame timestamps present, sorted."""
+        return sorted({t for t, _ in self.where})
+
+    def lasers(self, t_us: int) -> list[int]:
+        """Lasers with a row at frame ``t_us``, sorted."""
+        return sorted(laser for t, laser in self.where if t == t_us)
+
+    def row(self, t_us: int, laser: int, columns: list[str], frame: int) -> tuple[pa.Table, int] | None:
+        """(row group table, row) of (``t_us``, ``laser``), or None when the file has no such row."""
+        if (t_us, laser) not in self.where:
+            return None
+        group, row = self.where[(t_us, laser)]
+        if self._group is None or self._group[:2] != (group, tuple(columns)):
+            try:
+                self._group = (group, tuple(columns), self.file.read_row_group(group, columns=columns))
+            except (OSError, pa.ArrowException, KeyError) as exc:
+                raise FrameError(self.path, f"cannot read row group {group}: {exc}", frame=frame) from None
+        return self._group[2], row
+
+
+class _SegmentReading:
+    """One pass over a v2 segment: its components loaded, frames produced in time order."""
+
+    def __init__(self, source, lidar, pixel_poses, calibrations, vehicle_poses, boxes, lasers) -> None:
+        self.source = source
+        self.path = source.path
+        self.lidar = lidar
+        self.pixel_poses = pixel_poses
+        self.calibrations = calibrations
+        self.vehicle_poses = vehicle_poses
+        self.boxes = boxes
+        self.lasers = lasers
+        self.returns = ("1", "2") if source.options.returns == "both" else ("1",)
+        self.use_poses = source.options.poses == "auto"
+        top = calibrations.get(TOP)
+        self.vehicle_from_sensor = top.extrinsic if top is not None else np.eye(4)
+        self.sensor_from_vehicle = rigid_inverse(self.vehicle_from_sensor)
+        self.columns = [KEY_LASER] + [
+            f"{LIDAR}.range_image_return{r}.{part}" for r in self.returns for part in ("values", "shape")
+        ]
+
+    def frames(self, on_error: OnError) -> Iterator[Frame]:
+        """Sweeps in time order; bad frames go to ``on_error``."""
+        for frame_index, t_us in enumerate(self.lidar.times()):
+            try:
+                frame = self._frame(t_us, frame_index)
+            except FrameError as err:
+                on_error(err)
+                continue
+            yield frame
+
+    def _frame(self, t_us: int, frame_index: int) -> Frame:
+        frame_pose = self.vehicle_poses.get(t_us)
+        if self.use_poses and frame_pose is None:
+            raise FrameError(self.path, f"no vehicle_pose row for timestamp {t_us} µs", frame=frame_index)
+        parts = [
+            self._laser_points(t_us, laser, frame_pose, frame_index)
+            for laser in self.lidar.lasers(t_us)
+            if laser in self.lasers
+        ]
+        points = np.concatenate(parts) if parts else np.zeros((0, 4), np.float32)
+        if len(points) == 0:
+            raise FrameError(self.path, "no lidar returns in this frame", frame=frame_index)
+        keep = np.isfinite(points).all(axis=1)
+        if not keep.any():
+            raise FrameError(self.path, f"all {len(points)} points are NaN/Inf", frame=frame_index)
+        boxes = empty_boxes()
+        if self.boxes is not None and t_us in self.boxes:
+            boxes = boxes_to_sensor(*self.boxes[t_us], sensor_from_vehicle=self.sensor_from_vehicle)
+        pose = frame_pose @ self.vehicle_from_sensor if self.use_poses else np.eye(4)
+        return Frame(
+            t_ns=t_us * 1000,
+            points=points if keep.all() else points[keep],
+            sensor_pose=pose,
+            boxes=boxes,
+            index=frame_index,
+            source=f"{self.path}@{t_us}",
+        )
+
+    def _laser_points(self, t_us: int, laser: int, frame_pose, frame_index: int) -> np.ndarray:
+        name = LASER_NAMES.get(laser, str(laser))
+        if laser not in self.calibrations:
+            raise FrameError(self.path, f"no calibration for lidar {name}", frame=frame_index)
+        table, row = self.lidar.row(t_us, laser, self.columns, frame_index)
+        pixel_pose = self._pixel_pose(t_us, laser, frame_index) if frame_pose is not None else None
+        parts = []
+        for ret in self.returns:
+            image = _range_image(table, row, LIDAR, f"range_image_return{ret}", self.path, frame_index)
+            if image is None:
+                continue
+            try:
+                parts.append(
+                    range_image_to_points(
+                        image, self.calibrations[laser], self.sensor_from_vehicle, pixel_pose, frame_pose
+                    )
+                )
+            except ValueError as exc:
+                raise FrameError(self.path, f"lidar {name}: {exc}", frame=frame_index) from None
+        return np.concatenate(parts) if parts else np.zeros((0, 4), np.float32)
+
+    def _pixel_pose(self, t_us: int, laser: int, frame_index: int) -> np.ndarray | None:
+        """The per-pixel vehicle poses of this laser's range image (TOP only in the dataset), if stored."""
+        if self.pixel_poses is None:
+            return None
+        columns = [f"{POSE_IMAGE}.range_image_return1.values", f"{POSE_IMAGE}.range_image_return1.shape"]
+        found = self.pixel_poses.row(t_us, laser, columns, frame_index)
+        if found is None:
+            return None
+        table, row = found
+        return _range_image(table, row, POSE_IMAGE, "range_image_return1", self.pixel_poses.path, frame_index)
+
+
+def _range_image(
+    table: pa.Table, row: int, component: str, field: str, path: Path, frame_index: int
+) -> np.ndarray | None:
+    """The (H, W, C) float32 image ``<component>.<field>`` of one row, None when absent."""
+    values_cell = table.column(f"{component}.{field}.values")[row]
+    shape_cell = table.column(f"{component}.{field}.shape")[row]
+    if not values_cell.is_valid or not shape_cell.is_valid:
+        return None
+    shape = tuple(int(s) for s in shape_cell.as_py())
+    values = values_cell.values.to_numpy(zero_copy_only=False).astype(np.float32, copy=False)
+    if len(shape) != 3 or int(np.prod(shape)) != len(values):
+        raise FrameError(
+            path, f"{field} of {len(values)} values does not match its shape {shape}", frame=frame_index
+        )
+    return values.reshape(shape)

@@ -1,0 +1,197 @@
+"""The ``gridgen`` command line: every option of every command is exercised here."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from conftest import drive_dirs
+from gridgen.cli import app
+from gridgen.shards import Shard, find_shards
+
+runner = CliRunner()
+SMALL = ["--set", "grid.size=64"]
+
+
+def run(*args: str, code: int = 0):
+    result = runner.invoke(app, [str(a) for a in args])
+    assert result.exit_code == code, result.output + repr(result.exception)
+    return result
+
+
+def test_version_and_help():
+    assert "gridgen 0." in run("--version").output
+    for command in ("synth", "convert", "inspect", "config", "formats"):
+        assert "--help" in run(command, "--help").output
+
+
+def test_synth_kitti_is_deterministic(tmp_path):
+    a = run("synth", tmp_path / "a", "--drives", 2, "--frames", 3, "--seed", 5, "--quiet").output.split()
+    run("synth", tmp_path / "b", "-n", 2, "-f", 3, "--seed", 5, "--format", "kitti", "-q")
+    run("synth", tmp_path / "c", "-n", 1, "-f", 3, "--seed", 6, "-q")
+    assert len(a) == 2
+    bins = sorted((tmp_path / "a").rglob("*.bin"))
+    assert len(bins) == 6
+    same = sorted((tmp_path / "b").rglob("*.bin"))
+    other = sorted((tmp_path / "c").rglob("*.bin"))
+    assert all(x.read_bytes() == y.read_bytes() for x, y in zip(bins, same, strict=True))
+    assert bins[0].read_bytes() != other[0].read_bytes()
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "rosbag1"])
+def test_synth_ros_formats(tmp_path, fmt):
+    out = run("synth", tmp_path, "--frames", 3, "--format", fmt, "--quiet").output.split()
+    assert len(out) == 1
+    result = run("convert", out[0], "--output", tmp_path / "shards", *SMALL, "--quiet")
+    assert result.output == ""
+    (path,) = find_shards(tmp_path / "shards")
+    assert len(Shard(path)) == 3
+
+
+def test_convert_then_inspect(synth_kitti_root, tmp_path):
+    out = tmp_path / "out"
+    result = run("convert", synth_kitti_root, "--output", out, *SMALL)
+    assert "2 converted, 0 up to date, 0 failed" in result.output
+    again = run("convert", synth_kitti_root, "-o", out, *SMALL)
+    assert "0 converted, 2 up to date" in again.output
+    forced = run("convert", synth_kitti_root, "-o", out, *SMALL, "--force", "--json")
+    assert json.loads(forced.output)["converted"] == 2
+    shard = find_shards(out)[0]
+    summary = run("inspect", shard).output
+    assert "frames       12" in summary and "64 x 64 cells" in summary
+    info = json.loads(run("inspect", shard, "--json").output)
+    assert info["frames"] == 12 and info["grid_size"] == 64
+    assert abs(sum(info["fractions"].values()) - 1) < 1e-9
+    assert "ok (checksum ok)" in run("inspect", shard, "--verify").output
+    assert json.loads(run("inspect", shard, "--verify", "--json").output)["ok"] is True
+    run("inspect", shard, "--render", tmp_path / "f.png", "--frame", 3)
+    assert (tmp_path / "f.png").stat().st_size > 1000
+    run("inspect", shard, "--animate", tmp_path / "drive.gif", "--fps", 5)
+    assert (tmp_path / "drive.gif").read_bytes()[:6] == b"GIF89a"
+    run("inspect", shard, "--render", tmp_path / "g.png", "--frame", 99, code=1)
+    run("inspect", tmp_path / "missing.h5", code=2)
+
+
+def test_inspect_verify_fails_on_a_bad_shard(synth_kitti_root, tmp_path):
+    out = tmp_path / "out"
+    run("convert", synth_kitti_root, "-o", out, *SMALL, "-q")
+    shard = find_shards(out)[0]
+    data = bytearray(shard.read_bytes())
+    data[-200] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    result = run("inspect", shard, "--verify", code=1)
+    assert "SHA-256" in result.output
+
+
+def test_animate_mp4(synth_kitti_root, tmp_path):
+    pytest.importorskip("imageio_ffmpeg")
+    out = tmp_path / "out"
+    run("convert", synth_kitti_root, "-o", out, *SMALL, "-q")
+    run("inspect", find_shards(out)[0], "--animate", tmp_path / "drive.mp4")
+    assert (tmp_path / "drive.mp4").stat().st_size > 1000
+
+
+def test_convert_options_reach_the_shard(synth_kitti_root, tmp_path):
+    config = tmp_path / "grid.toml"
+    config.write_text(run("config", *SMALL, "--set", "grid.frame_mode=world").output)
+    out = tmp_path / "out"
+    run(
+        "convert",
+        synth_kitti_root,
+        "-o",
+        out,
+        "--config",
+        config,
+        "--store-measurements",
+        "--format",
+        "kitti-raw",
+        "--poses",
+        "identity",
+        "-q",
+    )
+    shard = Shard(find_shards(out)[0])
+    assert shard.config.grid.frame_mode == "world" and shard.config.grid.size == 64
+    assert shard.has_measurements and shard.attrs["pose_source"] == "identity"
+    assert np.allclose(shard.poses[:, :3, :3], np.eye(3))
+
+
+def test_convert_nominal_rate(kitti_copy, tmp_path):
+    for drive in drive_dirs(kitti_copy):
+        (drive / "velodyne_points" / "timestamps.txt").unlink()
+    failed = run("convert", kitti_copy, "-o", tmp_path / "a", *SMALL, "-q", code=1)
+    assert "timestamps.txt: missing" in failed.output
+    run("convert", kitti_copy, "-o", tmp_path / "b", *SMALL, "--nominal-rate", 5, "-q")
+    stamps = Shard(find_shards(tmp_path / "b")[0]).timestamps_ns
+    assert np.all(np.diff(stamps) == 200_000_000)
+
+
+def test_convert_on_error_and_workers(kitti_copy, tmp_path):
+    bad = drive_dirs(kitti_copy)[0]
+    victim = sorted((bad / "velodyne_points" / "data").glob("*.bin"))[2]
+    victim.write_bytes(victim.read_bytes()[:-3])
+    skipped = run(
+        "convert", kitti_copy, "-o", tmp_path / "skip", *SMALL, "--on-error", "skip", "--workers", 2
+    )
+    assert "2 converted" in skipped.output and "1 frames skipped" in skipped.output
+    assert str(victim) in skipped.output and "frame 2" in skipped.output
+    stopped = run("convert", kitti_copy, "-o", tmp_path / "stop", *SMALL, "--on-error", "stop", code=1)
+    assert "failed" in stopped.output and not (tmp_path / "stop" / f"{bad.name}.h5").exists()
+
+
+def test_convert_refuses_bad_arguments(synth_kitti_root, tmp_path):
+    run("convert", synth_kitti_root, "-o", tmp_path, "--set", "grid.size=7", code=2)
+    run("convert", synth_kitti_root, "-o", tmp_path, "--set", "nonsense", code=2)
+    run("convert", synth_kitti_root, "-o", tmp_path, "--format", "nope", code=2)
+    run("convert", synth_kitti_root, "-o", tmp_path, "--address", "127.0.0.1:1", code=2)
+    run("convert", tmp_path / "nowhere", "-o", tmp_path, code=2)
+
+
+def test_convert_lidar_odometry_poses(kitti_copy, tmp_path):
+    drive = drive_dirs(kitti_copy)[0]
+    shutil.rmtree(drive / "oxts")
+    for extra in sorted((drive / "velodyne_points" / "data").glob("*.bin"))[5:]:
+        extra.unlink()
+    out = tmp_path / "out"
+    run("convert", drive, "-o", out, *SMALL, "--poses", "lidar-odometry", "-q")
+    shard = Shard(find_shards(out)[0])
+    assert shard.attrs["pose_source"] == "lidar-odometry"
+    assert np.linalg.norm(shard.poses[-1, :3, 3] - shard.poses[0, :3, 3]) > 1.0  # the car moved
+
+
+def test_convert_ray_executor(synth_kitti_root, tmp_path):
+    pytest.importorskip("ray")
+    result = run(
+        "convert",
+        synth_kitti_root,
+        "-o",
+        tmp_path / "out",
+        *SMALL,
+        "--executor",
+        "ray",
+        "--address",
+        "local",
+        "--json",
+    )
+    assert json.loads(result.output)["converted"] == 2
+    assert all(Shard(p).attrs["source_format"] == "kitti-raw" for p in find_shards(tmp_path / "out"))
+
+
+def test_config_command(tmp_path):
+    text = run("config").output
+    assert "[grid]" in text and "size = 128" in text
+    data = json.loads(run("config", "--json", "--set", "aging.alpha=0.5").output)
+    assert data["aging"]["alpha"] == 0.5
+    path = tmp_path / "c.toml"
+    path.write_text(text)
+    assert run("config", "-c", path).output == text
+    assert "aging.alpha" in run("config", "-s", "aging.alpha=2", code=2).output
+
+
+def test_formats_command():
+    listed = run("formats").output
+    for name in ("kitti-raw", "kitti-odometry", "waymo-v2", "mcap"):
+        assert name in listed
