@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
-from multiprocessing import get_context
+from multiprocessing import get_all_start_methods, get_context
 from pathlib import Path
 
 import numpy as np
@@ -152,8 +152,16 @@ def _run(
 
 
 def _run_pool(tasks: list[LogTask], options: ConvertOptions, bar) -> Iterator[LogResult]:
-    """One process per worker, one task per log; a failed log under ``stop`` cancels the queued ones."""
-    ctx = get_context("spawn")
+    """One process per worker, one task per log; a failed log under ``stop`` cancels the queued ones.
+
+    Where ``fork`` exists the workers are forked from this process after its kernels are compiled, so they
+    start at once; elsewhere they are spawned and load the kernels from numba's cache.
+    """
+    if "fork" in get_all_start_methods():
+        warm_up(options.config)
+        ctx = get_context("fork")
+    else:  # pragma: no cover - macOS/Windows
+        ctx = get_context("spawn")
     with ProcessPoolExecutor(options.workers, mp_context=ctx, initializer=_init_worker) as pool:
         futures: dict[Future, LogTask] = {pool.submit(convert_task, t, options): t for t in tasks}
         while futures:
@@ -172,6 +180,17 @@ def _run_pool(tasks: list[LogTask], options: ConvertOptions, bar) -> Iterator[Lo
                 if result.status == "failed" and options.on_error == "stop":
                     for other in futures:
                         other.cancel()
+
+
+def warm_up(config: GridConfig) -> None:
+    """Compile (or load from cache) every kernel a conversion with ``config`` uses, on a tiny sweep."""
+    from gridgen.grid_builder import GridBuilder
+
+    rng = np.random.default_rng(0)
+    points = (rng.random((256, 4), dtype=np.float32) - 0.5) * np.float32(40.0)
+    builder = GridBuilder(config)
+    for k in range(2):
+        builder.step(Frame(t_ns=k * 100_000_000, points=points, sensor_pose=np.eye(4)))
 
 
 def _init_worker() -> None:

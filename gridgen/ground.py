@@ -46,15 +46,33 @@ def ground_mrf(xyz: np.ndarray, n: int, cell_m: float, threshold_m: float, empty
     z_max[:] = -np.inf
     z_min[:] = np.inf
     for p in range(n):
-        a = int(math.floor(xyz[p, 0] * inv_cell + 0.5)) + rings
-        b = int(math.floor(xyz[p, 1] * inv_cell + 0.5)) + rings
-        inside = (a >= 0) & (a < side) & (b >= 0) & (b < side)
-        c = a * side + b if inside else 0
-        cell_of[p] = c if inside else -1
-        if inside:
-            z = xyz[p, 2]
-            z_max[c] = max(z_max[c], z)
-            z_min[c] = min(z_min[c], z)
+        cell_of[p] = mrf_bin_point(xyz[p, 0], xyz[p, 1], xyz[p, 2], inv_cell, rings, side, z_max, z_min)
+    mrf_label_cells(z_max, z_min, threshold_m, empty_ground_z, rings, h_ground, cell_ground)
+    for p in range(n):
+        c = cell_of[p]
+        is_ground[p] = c >= 0 and cell_ground[c]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def mrf_bin_point(x: float, y: float, z: float, inv_cell: float, rings: int, side: int,
+                  z_max: np.ndarray, z_min: np.ndarray) -> int:
+    """The ``mrf`` cell of one point (−1 outside the grid), widening that cell's z range."""
+    a = int(math.floor(x * inv_cell + 0.5)) + rings
+    b = int(math.floor(y * inv_cell + 0.5)) + rings
+    if (a >= 0) & (a < side) & (b >= 0) & (b < side):
+        c = a * side + b
+        # unconditional stores: a branch on the comparison mispredicts on real sweeps
+        z_max[c] = max(z_max[c], z)
+        z_min[c] = min(z_min[c], z)
+        return c
+    return -1
+
+
+@numba.njit(cache=True, nogil=True)
+def mrf_label_cells(z_max: np.ndarray, z_min: np.ndarray, threshold_m: float, empty_ground_z: float,
+                    rings: int, h_ground: np.ndarray, cell_ground: np.ndarray) -> None:
+    """The ring sweep of ``ground_mrf`` on binned z ranges: ground flag and ground height per cell."""
+    side = 2 * rings + 1
     centre = rings * side + rings
     cell_ground[:] = False
     if z_max[centre] > -np.inf:
@@ -80,9 +98,6 @@ def ground_mrf(xyz: np.ndarray, n: int, cell_m: float, threshold_m: float, empty
                     h_ground[c] = hi
                 else:
                     h_ground[c] = h_hat
-    for p in range(n):
-        c = cell_of[p]
-        is_ground[p] = c >= 0 and cell_ground[c]
 
 
 @numba.njit(cache=True, nogil=True)

@@ -13,7 +13,7 @@ import numba
 import numpy as np
 
 from gridgen.config import GridConfig
-from gridgen.ground import GroundRemover
+from gridgen.ground import GroundRemover, mrf_bin_point, mrf_label_cells
 from gridgen.raycast import (
     FRAC_BITS,
     MAX_GRID_CELLS,
@@ -28,6 +28,19 @@ from gridgen.raycast import (
 UNKNOWN, OCCUPIED, FREE, EGO = 0, 1, 2, 3
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _keep(x: float, y: float, z: float, gx: float, gy: float, max_z: float, max_xy: float,
+          box_x_min: float, box_x_max: float, box_half_width: float, min_range_sq: float,
+          reach_m: float) -> bool:
+    """Whether one return survives the crop, the ego box, the minimum range and the reach limit."""
+    ay = abs(y)
+    # one non-short-circuit test: separate branches mispredict on real sweeps
+    return ((z <= max_z) & (abs(x) <= max_xy) & (ay <= max_xy)
+            & ((x < box_x_min) | (x > box_x_max) | (ay > box_half_width))
+            & (np.float64(x) * x + np.float64(y) * y >= min_range_sq)
+            & (abs(gx) <= reach_m) & (abs(gy) <= reach_m))
+
+
 @numba.njit(cache=True, nogil=True)
 def select_points(points: np.ndarray, max_z: float, max_xy: float, box_x_min: float, box_x_max: float,
                   box_half_width: float, min_range: float, grid_from_sensor: np.ndarray,
@@ -40,32 +53,87 @@ def select_points(points: np.ndarray, max_z: float, max_xy: float, box_x_min: fl
     sensor, or a non-finite one) are dropped too, which keeps the ray arithmetic within int64.
     """
     t = grid_from_sensor
+    t00, t01, t02, t03 = t[0, 0], t[0, 1], t[0, 2], t[0, 3]
+    t10, t11, t12, t13 = t[1, 0], t[1, 1], t[1, 2], t[1, 3]
     scale = ONE / resolution
     offset = cells / 2.0 * ONE + 0.5
     reach_m = MAX_REACH_CELLS * resolution
-    n = 0
     min_range_sq = min_range * min_range
+    n = 0
     for p in range(points.shape[0]):
         x = points[p, 0]
         y = points[p, 1]
         z = points[p, 2]
-        if not (z <= max_z and abs(x) <= max_xy and abs(y) <= max_xy):
-            continue
-        if box_x_min <= x <= box_x_max and abs(y) <= box_half_width:
-            continue
-        if np.float64(x) * x + np.float64(y) * y < min_range_sq:
-            continue
-        gx = t[0, 0] * x + t[0, 1] * y + t[0, 2] * z + t[0, 3]
-        gy = t[1, 0] * x + t[1, 1] * y + t[1, 2] * z + t[1, 3]
-        if not (abs(gx) <= reach_m and abs(gy) <= reach_m):
-            continue
-        out[n, 0] = x
-        out[n, 1] = y
-        out[n, 2] = z
-        pu[n] = np.int64(math.floor(gx * scale + offset))
-        pv[n] = np.int64(math.floor(gy * scale + offset))
-        n += 1
+        gx = t00 * x + t01 * y + t02 * z + t03
+        gy = t10 * x + t11 * y + t12 * z + t13
+        if _keep(x, y, z, gx, gy, max_z, max_xy, box_x_min, box_x_max, box_half_width, min_range_sq,
+                 reach_m):
+            out[n, 0] = x
+            out[n, 1] = y
+            out[n, 2] = z
+            pu[n] = np.int64(math.floor(gx * scale + offset))
+            pv[n] = np.int64(math.floor(gy * scale + offset))
+            n += 1
     return n
+
+
+@numba.njit(cache=True, nogil=True)
+def select_and_bin(points: np.ndarray, max_z: float, max_xy: float, box_x_min: float, box_x_max: float,
+                   box_half_width: float, min_range: float, grid_from_sensor: np.ndarray,
+                   resolution: float, cells: int, mrf_cell_m: float, rings: int, out: np.ndarray,
+                   pu: np.ndarray, pv: np.ndarray, cell_of: np.ndarray, z_max: np.ndarray,
+                   z_min: np.ndarray) -> int:
+    """``select_points`` and the ``mrf`` binning of ``ground_mrf`` in one pass over the sweep.
+
+    Besides ``out``, ``pu``, ``pv`` it fills ``cell_of[:n]`` and the per-cell z ranges exactly as
+    ``ground_mrf`` does, so ``mrf_label_cells`` can follow directly.
+    """
+    t = grid_from_sensor
+    t00, t01, t02, t03 = t[0, 0], t[0, 1], t[0, 2], t[0, 3]
+    t10, t11, t12, t13 = t[1, 0], t[1, 1], t[1, 2], t[1, 3]
+    scale = ONE / resolution
+    offset = cells / 2.0 * ONE + 0.5
+    reach_m = MAX_REACH_CELLS * resolution
+    min_range_sq = min_range * min_range
+    inv_cell = 1.0 / mrf_cell_m
+    side = 2 * rings + 1
+    z_max[:] = -np.inf
+    z_min[:] = np.inf
+    n = 0
+    for p in range(points.shape[0]):
+        x = points[p, 0]
+        y = points[p, 1]
+        z = points[p, 2]
+        gx = t00 * x + t01 * y + t02 * z + t03
+        gy = t10 * x + t11 * y + t12 * z + t13
+        if _keep(x, y, z, gx, gy, max_z, max_xy, box_x_min, box_x_max, box_half_width, min_range_sq,
+                 reach_m):
+            out[n, 0] = x
+            out[n, 1] = y
+            out[n, 2] = z
+            pu[n] = np.int64(math.floor(gx * scale + offset))
+            pv[n] = np.int64(math.floor(gy * scale + offset))
+            cell_of[n] = mrf_bin_point(x, y, z, inv_cell, rings, side, z_max, z_min)
+            n += 1
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
+def flag_and_rasterise(cell_of: np.ndarray, cell_ground: np.ndarray, pu: np.ndarray, pv: np.ndarray,
+                       n: int, is_ground: np.ndarray, occupied: np.ndarray) -> None:
+    """Per-point ``mrf`` ground flags from the cell labels, and ``rasterise_obstacles``, in one pass."""
+    h, w = occupied.shape
+    occupied[:, :] = 0
+    for p in range(n):
+        c = cell_of[p]
+        g = c >= 0 and cell_ground[c]
+        is_ground[p] = g
+        if g:
+            continue
+        i = pu[p] >> FRAC_BITS
+        j = pv[p] >> FRAC_BITS
+        if 0 <= i < h and 0 <= j < w:
+            occupied[i, j] = 1
 
 
 @numba.njit(cache=True, nogil=True)
@@ -156,6 +224,7 @@ class MeasurementBuilder:
         self.is_ground = np.empty(self._capacity, dtype=np.bool_)
         self.pu = np.empty(self._capacity, dtype=np.int64)
         self.pv = np.empty(self._capacity, dtype=np.int64)
+        self.cell_of = np.empty(self._capacity, dtype=np.int32)
 
     def __call__(self, points: np.ndarray,
                  grid_from_sensor: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -168,12 +237,22 @@ class MeasurementBuilder:
         self._reserve(points.shape[0])
         res = cfg.grid.resolution_m
         size = cfg.grid.size
-        n = select_points(points, cfg.ground.max_z_m, cfg.ground.max_xy_m, cfg.ego.box_x_min_m,
-                          cfg.ego.box_x_max_m, cfg.ego.box_half_width_m, cfg.ego.min_range_m, t, res,
-                          size, self.xyz, self.pu, self.pv)
+        g, e = cfg.ground, cfg.ego
+        if g.method == "mrf":
+            gr = self.ground
+            n = select_and_bin(points, g.max_z_m, g.max_xy_m, e.box_x_min_m, e.box_x_max_m,
+                               e.box_half_width_m, e.min_range_m, t, res, size, g.mrf_cell_m, gr.rings,
+                               self.xyz, self.pu, self.pv, self.cell_of, gr._z_max, gr._z_min)
+            mrf_label_cells(gr._z_max, gr._z_min, g.mrf_threshold_m, g.empty_ground_z_m, gr.rings,
+                            gr._h_ground, gr._cell_ground)
+            flag_and_rasterise(self.cell_of, gr._cell_ground, self.pu, self.pv, n, self.is_ground,
+                               self.occupied)
+        else:
+            n = select_points(points, g.max_z_m, g.max_xy_m, e.box_x_min_m, e.box_x_max_m,
+                              e.box_half_width_m, e.min_range_m, t, res, size, self.xyz, self.pu, self.pv)
+            self.ground.classify(self.xyz, n, self.is_ground)
+            rasterise_obstacles(self.pu, self.pv, self.is_ground, n, self.occupied)
         self.n_selected = n
-        self.ground.classify(self.xyz, n, self.is_ground)
-        rasterise_obstacles(self.pu, self.pv, self.is_ground, n, self.occupied)
         su = np.int64(to_fixed(t[0, 3], res, size))
         sv = np.int64(to_fixed(t[1, 3], res, size))
         self.free[:, :] = 0

@@ -86,20 +86,20 @@ def _truncate_bin(drive: Path) -> str:
 
 def _empty_bin(drive: Path) -> str:
     sorted((drive / "velodyne_points/data").glob("*.bin"))[4].write_bytes(b"")
-    return "no valid points"
+    return "empty sweep"
 
 
 def _all_nan_bin(drive: Path) -> str:
     path = sorted((drive / "velodyne_points/data").glob("*.bin"))[4]
     n = path.stat().st_size // 16
     np.full((n, 4), np.nan, np.float32).tofile(path)
-    return "no valid points"
+    return "are NaN/Inf"
 
 
 def _all_inf_bin(drive: Path) -> str:
     path = sorted((drive / "velodyne_points/data").glob("*.bin"))[4]
     np.full((100, 4), np.inf, np.float32).tofile(path)
-    return "no valid points"
+    return "are NaN/Inf"
 
 
 def _missing_oxts(drive: Path) -> str:

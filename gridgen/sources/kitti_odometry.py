@@ -16,35 +16,7 @@ from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
 from gridgen.sources import register_source
 from gridgen.sources.base import LogSource, OnError, raise_error
-
-KITTI_POINT_BYTES = 16  # float32 x, y, z, reflectance
-
-
-def read_velodyne_bin(path: Path, index: int = 0) -> np.ndarray:
-    """The finite points of one KITTI ``.bin`` sweep as (N, 4) float32; a bad sweep raises FrameError."""
-    try:
-        raw = Path(path).read_bytes()
-    except OSError as exc:
-        raise FrameError(path, f"cannot read sweep: {exc.strerror or exc}", frame=index) from None
-    if len(raw) % KITTI_POINT_BYTES:
-        raise FrameError(
-            path,
-            f"size {len(raw)} bytes is not a multiple of {KITTI_POINT_BYTES} (truncated sweep?)",
-            frame=index,
-        )
-    points = np.frombuffer(raw, dtype="<f4").reshape(-1, 4)
-    return finite_points(points, path, index)
-
-
-def finite_points(points: np.ndarray, path: Path | str, index: int) -> np.ndarray:
-    """Drop rows with NaN/Inf coordinates; an empty or all-invalid sweep raises FrameError."""
-    if len(points) == 0:
-        raise FrameError(path, "empty sweep (no points)", frame=index)
-    keep = np.isfinite(points[:, :3]).all(axis=1)
-    if not keep.any():
-        raise FrameError(path, f"all {len(points)} points are NaN/Inf", frame=index)
-    out = points if keep.all() else points[keep]
-    return np.ascontiguousarray(out, dtype=np.float32)
+from gridgen.sources.points import read_velodyne_bin
 
 
 def parse_pose_line(line: str) -> np.ndarray:

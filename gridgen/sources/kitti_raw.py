@@ -20,23 +20,10 @@ from gridgen.frame import BOX_DTYPE, Frame, empty_boxes, is_moving
 from gridgen.sources import register_source
 from gridgen.sources.base import LogSource, OnError, raise_error
 from gridgen.sources.kitti_tracklets import Tracklet, read_tracklets
+from gridgen.sources.points import read_velodyne_bin
 
 EARTH_RADIUS_M = 6378137.0
 N_OXTS_FIELDS = 30
-
-
-def read_velodyne_bin(path: Path, index: int) -> np.ndarray:
-    """One sweep as (N, 4) float32 with NaN/Inf points dropped; a bad file raises FrameError."""
-    size = path.stat().st_size
-    if size % 16:
-        raise FrameError(path, f"size {size} bytes is not a multiple of 16 (truncated sweep)", index)
-    points = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
-    finite = np.isfinite(points).all(axis=1)
-    if not finite.all():
-        points = points[finite]
-    if len(points) == 0:
-        raise FrameError(path, "sweep has no valid points", index)
-    return points
 
 
 def parse_timestamp_ns(text: str) -> int:

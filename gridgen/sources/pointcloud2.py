@@ -12,8 +12,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import numba
 import numpy as np
+
+from gridgen.sources.points import compact_finite
 
 # sensor_msgs/PointField datatype constants -> NumPy type (without byte order).
 POINTFIELD_TYPES: dict[int, str] = {
@@ -162,20 +163,6 @@ def _gather_float32(
             out[..., j : j + run].view(block)[..., 0] = src
         j += run
     return out.reshape(-1, k)
-
-
-@numba.njit(cache=True, nogil=True)
-def compact_finite(points: np.ndarray) -> int:
-    """Move the rows with finite x, y, z to the front of ``points`` (in place, order kept); their count."""
-    n, k = points.shape
-    kept = 0
-    for i in range(n):
-        if np.isfinite(points[i, 0]) and np.isfinite(points[i, 1]) and np.isfinite(points[i, 2]):
-            if kept != i:
-                for c in range(k):
-                    points[kept, c] = points[i, c]
-            kept += 1
-    return kept
 
 
 def decode_message(msg: Any, keep_invalid: bool = False) -> np.ndarray:

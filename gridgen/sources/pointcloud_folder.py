@@ -22,7 +22,8 @@ from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
 from gridgen.sources import register_source
 from gridgen.sources.base import LogSource, OnError, raise_error
-from gridgen.sources.kitti_odometry import finite_points, identity_with_file, read_pose_file, read_times
+from gridgen.sources.kitti_odometry import identity_with_file, read_pose_file, read_times
+from gridgen.sources.points import finite_points
 
 SUFFIXES = (".pcd", ".ply")
 INTENSITY_NAMES = ("intensity", "reflectance", "remission", "i")

@@ -1,0 +1,57 @@
+"""Point arrays shared by the readers: dropping NaN/Inf returns and reading KITTI ``.bin`` sweeps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numba
+import numpy as np
+
+from gridgen.errors import FrameError
+
+KITTI_POINT_BYTES = 16  # float32 x, y, z, reflectance
+
+
+@numba.njit(cache=True, nogil=True)
+def compact_finite(points: np.ndarray) -> int:
+    """Move the rows with finite x, y, z to the front of ``points`` (in place, order kept); their count."""
+    n, k = points.shape
+    kept = 0
+    for i in range(n):
+        if np.isfinite(points[i, 0]) and np.isfinite(points[i, 1]) and np.isfinite(points[i, 2]):
+            if kept != i:
+                for c in range(k):
+                    points[kept, c] = points[i, c]
+            kept += 1
+    return kept
+
+
+def finite_points(points: np.ndarray, path: Path | str, index: int) -> np.ndarray:
+    """The rows of a float32 (N, k) sweep with finite x, y, z; an empty or all-invalid sweep is a FrameError.
+
+    Works in place when ``points`` is a writable contiguous float32 array (one pass, no temporaries).
+    """
+    if len(points) == 0:
+        raise FrameError(path, "empty sweep (no points)", frame=index)
+    if points.dtype != np.float32 or not points.flags.c_contiguous or not points.flags.writeable:
+        points = np.array(points, dtype=np.float32, order="C")
+    kept = compact_finite(points)
+    if kept == 0:
+        raise FrameError(path, f"all {len(points)} points are NaN/Inf", frame=index)
+    return points[:kept]
+
+
+def read_velodyne_bin(path: Path | str, index: int = 0) -> np.ndarray:
+    """The finite points of one KITTI ``.bin`` sweep as (N, 4) float32; a bad sweep raises FrameError."""
+    try:
+        size = Path(path).stat().st_size
+        if size % KITTI_POINT_BYTES:
+            raise FrameError(
+                path,
+                f"size {size} bytes is not a multiple of {KITTI_POINT_BYTES} (truncated sweep?)",
+                frame=index,
+            )
+        points = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    except OSError as exc:
+        raise FrameError(path, f"cannot read sweep: {exc.strerror or exc}", frame=index) from None
+    return finite_points(points, path, index)
