@@ -3,6 +3,9 @@
 Run as ``python benchmarks/bench_grid.py`` (one core: NUMBA_NUM_THREADS=1 is set here). Uses the
 first real KITTI sweep from ../shared/data when present, else a synthetic 120k-point sweep. Also
 times the first GridBuilder.step in fresh processes, with an empty and with a warm numba cache.
+The numba rows are the kernels exactly as MeasurementBuilder runs them; with ``mrf`` ground the
+builder bins the returns while it selects them and flags ground while it rasterises, so those
+rows pair with the sums of the matching NumPy stages.
 """
 
 from __future__ import annotations
@@ -30,12 +33,14 @@ import numpy_reference as ref  # noqa: E402
 
 from gridgen.config import GridConfig  # noqa: E402
 from gridgen.fusion import EvidentialGrid, grid_geometry  # noqa: E402
+from gridgen.ground import mrf_label_cells  # noqa: E402
 from gridgen.measure import (  # noqa: E402
     MeasurementBuilder,
     ego_footprint,
+    flag_and_rasterise,
     label_cells,
     rasterise_obstacles,
-    select_points,
+    select_and_bin,
 )
 from gridgen.raycast import free_space_ray, free_space_reference, to_fixed  # noqa: E402
 
@@ -71,19 +76,20 @@ def load_sweep() -> tuple[np.ndarray, str]:
     return pts, "synthetic 120k points"
 
 
-def best_ms(fn, repeats: int) -> tuple[float, float, float]:
-    """(median wall, minimum wall, median thread CPU) time of ``fn()`` in ms over ``repeats`` calls.
+def best_ms(fn, repeats: int) -> tuple[float, float, float, float]:
+    """(median wall, minimum wall, median thread CPU, minimum thread CPU) of ``fn()`` in ms.
 
     On a shared machine the wall median includes preemption; the CPU time does not.
     """
     wall, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
-        c = time.thread_time()
+        t = time.perf_counter_ns()
+        c = time.thread_time_ns()
         fn()
-        cpu.append(time.thread_time() - c)
-        wall.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(wall), 1e3 * min(wall), 1e3 * statistics.median(cpu)
+        cpu.append(time.thread_time_ns() - c)
+        wall.append(time.perf_counter_ns() - t)
+    return (1e-6 * statistics.median(wall), 1e-6 * min(wall), 1e-6 * statistics.median(cpu),
+            1e-6 * min(cpu))
 
 
 def numba_stages(points, cfg, repeats):
@@ -97,13 +103,33 @@ def numba_stages(points, cfg, repeats):
     g, e, m = cfg.ground, cfg.ego, cfg.masses
     n = mb.n_selected
     su = sv = np.int64(to_fixed(0.0, res, size))
-    stages = {
-        "select+project": lambda: select_points(points, g.max_z_m, g.max_xy_m, e.box_x_min_m, e.box_x_max_m,
-                                                e.box_half_width_m, e.min_range_m, t, res, size, mb.xyz,
-                                                mb.pu, mb.pv),
-        f"ground ({g.method})": lambda: mb.ground.classify(mb.xyz, n, mb.is_ground),
-        "rasterise": lambda: rasterise_obstacles(mb.pu, mb.pv, mb.is_ground, n, mb.occupied),
-    }
+    gr = mb.ground
+    mrf = g.method == "mrf"
+
+    def select_project():
+        select_and_bin(points, g.max_z_m, g.max_xy_m, e.box_x_min_m, e.box_x_max_m, e.box_half_width_m,
+                       e.min_range_m, t, res, size, g.mrf_cell_m, gr.rings if mrf else 0, not mrf, mrf,
+                       mb._keep, mb._u, mb._v, mb._cell, mb.xyz, mb.pu, mb.pv, mb.cell_of, gr._z_max,
+                       gr._z_min)
+
+    if mrf:
+        # the builder's fused path: the mrf binning happens while the selected returns are gathered
+        def select_and_ground():
+            select_project()
+            mrf_label_cells(gr._z_max, gr._z_min, g.mrf_threshold_m, g.empty_ground_z_m, gr.rings,
+                            gr._h_ground, gr._cell_ground)
+
+        stages = {
+            "select+project+ground (mrf)": select_and_ground,
+            "rasterise (+ground flags)": lambda: flag_and_rasterise(mb.cell_of, gr._cell_ground, mb.pu, mb.pv,
+                                                                    n, mb.is_ground, mb.occupied),
+        }
+    else:
+        stages = {
+            "select+project": select_project,
+            f"ground ({g.method})": lambda: gr.classify(mb.xyz, n, mb.is_ground),
+            "rasterise": lambda: rasterise_obstacles(mb.pu, mb.pv, mb.is_ground, n, mb.occupied),
+        }
     if cfg.free_space.method == "ray":
         stages["free space (ray)"] = lambda: free_space_ray(su, sv, mb.pu, mb.pv, n, mb.free, mb._fan)
     else:
@@ -143,7 +169,7 @@ def numpy_stages(points, cfg):
     xyz = ref.select_points(points, cfg.ground, cfg.ego)
     pu, pv = ref.project_points(xyz, np.eye(4), res, size)
     out["select+project"] = time.thread_time() - t0
-    t0 = time.thread_time()
+    t1 = time.thread_time()
     if g.method == "mrf":
         rings = int(math.ceil(g.max_xy_m / g.mrf_cell_m)) + 1
         is_ground = ref.ground_mrf(xyz, g.mrf_cell_m, g.mrf_threshold_m, g.empty_ground_z_m, rings)
@@ -153,10 +179,13 @@ def numpy_stages(points, cfg):
     else:
         is_ground, _, _ = ref.ground_ransac(xyz, g.ransac_iterations, g.ransac_threshold_m, g.ransac_seed,
                                             g.empty_ground_z_m)
-    out[f"ground ({g.method})"] = time.thread_time() - t0
+    out[f"ground ({g.method})"] = time.thread_time() - t1
+    if g.method == "mrf":
+        out["select+project+ground (mrf)"] = time.thread_time() - t0
+        del out["select+project"], out[f"ground ({g.method})"]
     t0 = time.thread_time()
     occupied = ref.rasterise_obstacles(pu, pv, is_ground, shape)
-    out["rasterise"] = time.thread_time() - t0
+    out["rasterise (+ground flags)" if g.method == "mrf" else "rasterise"] = time.thread_time() - t0
     su = sv = to_fixed(0.0, res, size)
     t0 = time.thread_time()
     if cfg.free_space.method == "ray":
@@ -218,11 +247,12 @@ def main() -> None:
           f"NUMBA_NUM_THREADS={os.environ['NUMBA_NUM_THREADS']}")
     fast = numba_stages(points, cfg, args.repeats)
     slow = numpy_stages(points, cfg)
-    print(f"{'stage':32s} {'numpy cpu':>10s} | {'numba wall med':>14s} {'wall min':>9s} {'cpu med':>8s}"
-          f" | {'ratio':>6s}")
-    for name, (median, least, cpu) in fast.items():
+    print(f"{'stage':30s} {'numpy cpu':>9s} | {'numba wall med':>14s} {'wall min':>8s} {'cpu med':>7s}"
+          f" {'cpu min':>7s} | {'ratio':>5s}")
+    for name, (median, least, cpu, cpu_min) in fast.items():
         ratio = slow[name] / cpu
-        print(f"{name:32s} {slow[name]:10.1f} | {median:14.3f} {least:9.3f} {cpu:8.3f} | {ratio:5.0f}x")
+        print(f"{name:30s} {slow[name]:9.1f} | {median:14.3f} {least:8.3f} {cpu:7.3f} {cpu_min:7.3f} |"
+              f" {ratio:4.0f}x")
     print("ms; ratio = NumPy reference thread CPU (one run) / numba thread CPU median, same run")
     if not args.no_first_call:
         print("first GridBuilder.step in a fresh process (two 20k-point sweeps):")

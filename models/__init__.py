@@ -1,5 +1,26 @@
-"""Environment-prediction models (PyTorch only): ``models.build(name)``, ``models.names()``."""
+"""Environment-prediction models (PyTorch only): ``models.build(name, **overrides)``, ``models.names()``.
 
+The interface every model in the zoo shares
+-------------------------------------------
+* ``models.build(name, **overrides)`` returns an ``nn.Module`` at the paper's configuration; every
+  hyperparameter the paper varies is a keyword of the builder.
+* ``model(frames, n_context) -> predictions``: ``frames`` is (B, T, C, H, W) float in [0, 1] with
+  C = 2 (m_O, m_F); ``predictions`` has the same shape. Prediction t depends only on frames
+  < min(t, n_context): teacher forced while t < n_context, after which the model's own previous
+  prediction replaces the input (both channels). Prediction 0 is defined by each model (PredNet:
+  Â_0 from the all-zero initial state; the baselines: the output for an all-zero input frame).
+* PredNet variants (``prednet``, ``prednet_taa``, ``prednet_saa``) also take ``return_errors=True`` and
+  then return ``(predictions, errors)`` with errors (B, T, n_layers): the mean of E_l at each step,
+  for the "t+1" error-mode loss. They need 1 ≤ n_context ≤ T.
+* Models whose parameters depend on the grid size (peepholes, relative-position tables) take
+  ``input_size=(H, W)`` (default (128, 128)).
+* Nothing fixes a device or dtype: move the model with ``.to()``; CPU/CUDA, float32 and bf16 autocast.
+"""
+
+import models.cdna  # noqa: F401
+import models.convlstm  # noqa: F401
+import models.prednet  # noqa: F401  (registers prednet, prednet_taa, prednet_saa)
+import models.predrnnpp  # noqa: F401
 from models._registry import build, names, register_model
 
 __all__ = ["build", "names", "register_model"]

@@ -1,0 +1,146 @@
+"""ConvLSTM encoder–forecaster baseline (Shi et al. 2015) and the recurrent plumbing the baselines share.
+
+Every baseline here is a one-frame-ahead recurrent predictor driven by ``rollout``: step ``t`` reads
+input ``t - 1`` and emits prediction ``t``. Input ``t - 1`` is ground-truth frame ``t - 1`` while
+``t - 1 < n_context`` and the model's own prediction ``t - 1`` afterwards, so from frame ``n_context``
+on the model's previous prediction replaces the input. Step 0 reads an all-zero frame (m_O = m_F = 0,
+the vacuous "all unknown" grid) with zero recurrent state, so prediction 0 is the model's learned
+prior grid. Hence prediction ``t`` depends only on frames ``< min(t, n_context)``.
+
+``ConvLSTM`` (registered as ``convlstm``): a downsampling encoder of ConvLSTM layers (each behind a
+stride-2 convolution) and an upsampling forecaster of ConvLSTM layers (each followed by a stride-2
+transposed convolution), then a 1×1 head and a sigmoid, so outputs lie in (0, 1). The forecaster
+reads the encoder's deepest hidden map, as in Shi et al.'s encoder–forecaster, but runs at every step
+so that teacher forcing and free running share one network. No peepholes (Shi's Hadamard
+peepholes are parameters the size of the grid, which would tie the model to one grid size).
+Default configuration (channels 64/128/128, 3×3 kernels, H and W divisible by 8): 5,992,770
+parameters.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from models._registry import register_model
+
+State = TypeVar("State")
+LSTMState = tuple[torch.Tensor, torch.Tensor]
+
+
+def check_frames(frames: torch.Tensor, n_context: int, channels: int) -> None:
+    """Raise ValueError unless ``frames`` is (B, T, channels, H, W) and 0 <= n_context <= T."""
+    if frames.ndim != 5 or frames.shape[2] != channels:
+        raise ValueError(f"frames must be (B, T, {channels}, H, W), got {tuple(frames.shape)}")
+    if not 0 <= n_context <= frames.shape[1]:
+        raise ValueError(f"n_context must be in [0, T={frames.shape[1]}], got {n_context}")
+
+
+def rollout(
+    step: Callable[[torch.Tensor, State | None], tuple[torch.Tensor, State]],
+    frames: torch.Tensor,
+    n_context: int,
+) -> torch.Tensor:
+    """Unroll a one-step predictor: teacher-forced on frames < n_context, then fed its own output."""
+    state: State | None = None
+    previous = torch.zeros_like(frames[:, 0])
+    predictions = []
+    for t in range(frames.shape[1]):
+        if t > 0:
+            previous = frames[:, t - 1] if t - 1 < n_context else predictions[t - 1]
+        prediction, state = step(previous, state)
+        predictions.append(prediction.to(frames.dtype))
+    return torch.stack(predictions, dim=1)
+
+
+class ConvLSTMCell(nn.Module):
+    """Convolutional LSTM cell without peepholes: gates from one convolution over [x, h]."""
+
+    def __init__(self, *, in_channels: int, hidden: int, kernel_size: int = 3, forget_bias: float = 1.0):
+        super().__init__()
+        if kernel_size % 2 != 1:
+            raise ValueError(f"kernel_size must be odd, got {kernel_size}")
+        self.hidden = hidden
+        self.gates = nn.Conv2d(in_channels + hidden, 4 * hidden, kernel_size, padding=kernel_size // 2)
+        with torch.no_grad():
+            self.gates.bias[hidden : 2 * hidden].fill_(forget_bias)
+
+    def forward(self, x: torch.Tensor, state: LSTMState | None) -> tuple[torch.Tensor, LSTMState]:
+        """Advance one step; ``state`` is (h, c) or None for zeros. Returns (h, (h, c))."""
+        if state is None:
+            zeros = x.new_zeros(x.shape[0], self.hidden, *x.shape[2:])
+            state = (zeros, zeros)
+        h, c = state
+        i, f, o, g = self.gates(torch.cat([x, h.to(x.dtype)], dim=1)).chunk(4, dim=1)
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        h = torch.sigmoid(o) * torch.tanh(c)
+        return h, (h, c)
+
+
+class ConvLSTM(nn.Module):
+    """Encoder–forecaster ConvLSTM stack: the plain recurrent baseline for grid prediction."""
+
+    def __init__(
+        self,
+        *,
+        in_channels: int = 2,
+        channels: Sequence[int] = (64, 128, 128),
+        kernel_size: int = 3,
+        forget_bias: float = 1.0,
+    ):
+        super().__init__()
+        if len(channels) < 1:
+            raise ValueError("channels needs at least one entry")
+        self.in_channels = in_channels
+        self.factor = 2 ** len(channels)
+        widths = [in_channels, *channels]
+        self.down = nn.ModuleList(
+            nn.Conv2d(a, b, 3, stride=2, padding=1) for a, b in zip(widths[:-1], channels, strict=True)
+        )
+        self.encoder = nn.ModuleList(
+            ConvLSTMCell(in_channels=c, hidden=c, kernel_size=kernel_size, forget_bias=forget_bias)
+            for c in channels
+        )
+        top_down = list(reversed(channels))
+        self.forecaster = nn.ModuleList(
+            ConvLSTMCell(in_channels=c, hidden=c, kernel_size=kernel_size, forget_bias=forget_bias)
+            for c in top_down
+        )
+        out_widths = [*top_down[1:], top_down[-1]]
+        self.up = nn.ModuleList(
+            nn.ConvTranspose2d(a, b, 4, stride=2, padding=1)
+            for a, b in zip(top_down, out_widths, strict=True)
+        )
+        self.head = nn.Conv2d(out_widths[-1], in_channels, 1)
+
+    def step(self, x: torch.Tensor, state: list[LSTMState] | None) -> tuple[torch.Tensor, list[LSTMState]]:
+        """Predict the next grid from grid ``x`` and the per-layer states (None: zeros)."""
+        if x.shape[-2] % self.factor or x.shape[-1] % self.factor:
+            raise ValueError(f"grid size {tuple(x.shape[-2:])} must be divisible by {self.factor}")
+        cells = [*self.encoder, *self.forecaster]
+        old = state if state is not None else [None] * len(cells)
+        new: list[LSTMState] = []
+        h = x
+        for down, cell, s in zip(self.down, self.encoder, old[: len(self.encoder)], strict=True):
+            h, s = cell(F.leaky_relu(down(h), 0.2), s)
+            new.append(s)
+        for up, cell, s in zip(self.up, self.forecaster, old[len(self.encoder) :], strict=True):
+            h, s = cell(h, s)
+            new.append(s)
+            h = F.leaky_relu(up(h), 0.2)
+        return torch.sigmoid(self.head(h)), new
+
+    def forward(self, frames: torch.Tensor, n_context: int) -> torch.Tensor:
+        """(B, T, C, H, W) grids in [0, 1] -> (B, T, C, H, W) one-step-ahead predictions in (0, 1)."""
+        check_frames(frames, n_context, self.in_channels)
+        return rollout(self.step, frames, n_context)
+
+
+@register_model
+def convlstm(**overrides: Any) -> ConvLSTM:
+    """ConvLSTM encoder–forecaster at its default configuration, with keyword overrides."""
+    return ConvLSTM(**overrides)

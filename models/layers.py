@@ -1,0 +1,159 @@
+"""Shared building blocks: the ConvLSTM gate update, peepholes, and relative-position attention ops.
+
+Everything here works on whatever device and dtype its inputs and parameters live on; nothing creates
+parameters inside ``forward``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+
+GATES = 4  # i, f, c̃, o — the channel order of every fused gate tensor in this package
+
+
+class LSTMState(NamedTuple):
+    """Hidden and memory state of a ConvLSTM layer, each (B, C, H, W)."""
+
+    h: Tensor
+    c: Tensor
+
+
+class Peepholes(nn.Module):
+    """Full-size peephole weights W_ci, W_cf, W_co of shape (1, C, H, W), initialised to 0."""
+
+    def __init__(self, channels: int, size: tuple[int, int]) -> None:
+        super().__init__()
+        self.size = tuple(size)
+        shape = (1, channels, *self.size)
+        self.w_ci = nn.Parameter(torch.zeros(shape))
+        self.w_cf = nn.Parameter(torch.zeros(shape))
+        self.w_co = nn.Parameter(torch.zeros(shape))
+
+
+def lstm_update(
+    pre: Tensor, c: Tensor, peepholes: Peepholes | None = None, forget_bias: float = 0.0
+) -> LSTMState:
+    """Apply the ConvLSTM equations to pre-activations ``pre`` (B, 4C, H, W) ordered i, f, c̃, o."""
+    i, f, g, o = pre.chunk(GATES, dim=1)
+    if peepholes is not None:
+        if tuple(c.shape[-2:]) != peepholes.size:
+            raise ValueError(f"state is {tuple(c.shape[-2:])} but peepholes were built for {peepholes.size}")
+        i = i + c * peepholes.w_ci
+        f = f + c * peepholes.w_cf
+    c_new = torch.sigmoid(f + forget_bias) * c + torch.sigmoid(i) * torch.tanh(g)
+    if peepholes is not None:
+        o = o + c_new * peepholes.w_co
+    return LSTMState(torch.sigmoid(o) * torch.tanh(c_new), c_new)
+
+
+class ConvLSTMCell(nn.Module):
+    """ConvLSTM cell whose four gate convolutions run as one conv over [x, h] (optional peepholes)."""
+
+    def __init__(
+        self,
+        in_channels: int,
+        hidden_channels: int,
+        kernel_size: int = 3,
+        *,
+        peephole_size: tuple[int, int] | None = None,
+        forget_bias: float = 0.0,
+    ) -> None:
+        super().__init__()
+        self.hidden_channels = hidden_channels
+        self.forget_bias = forget_bias
+        self.gates = nn.Conv2d(
+            in_channels + hidden_channels, GATES * hidden_channels, kernel_size, padding=kernel_size // 2
+        )
+        self.peepholes = None if peephole_size is None else Peepholes(hidden_channels, peephole_size)
+
+    def zero_state(self, batch: int, height: int, width: int, *, like: Tensor) -> LSTMState:
+        """All-zero (h, c) for a batch of ``height`` × ``width`` maps, on ``like``'s device and dtype."""
+        zeros = like.new_zeros(batch, self.hidden_channels, height, width)
+        return LSTMState(zeros, zeros)
+
+    def forward(self, x: Tensor, state: tuple[Tensor, Tensor]) -> LSTMState:
+        """One step: (x_t, (h_{t-1}, c_{t-1})) → (h_t, c_t)."""
+        h, c = state
+        return lstm_update(self.gates(torch.cat([x, h], dim=1)), c, self.peepholes, self.forget_bias)
+
+
+def relative_index(length: int, device: torch.device | None = None) -> Tensor:
+    """(length, length) table row of offset key − query, shifted to 0 … 2·length − 2."""
+    pos = torch.arange(length, device=device)
+    return pos[None, :] - pos[:, None] + (length - 1)
+
+
+def relative_axis_logits(
+    q: Tensor, table_h: Tensor, table_w: Tensor, height: int, width: int
+) -> tuple[Tensor, Tensor]:
+    """Row and column parts of the relative-position logits (Bello et al. 2019) of flattened queries.
+
+    ``q`` is (..., H·W, d) in row-major cell order; ``table_h`` (*lead, 2H − 1, d) and ``table_w``
+    (*lead, 2W − 1, d) hold one embedding per offset, where ``*lead`` broadcasts against ``q``'s leading
+    dims (e.g. one table per gate, shared across heads). Returns ``row`` (..., H·W, H) with
+    row[i, r] = q_i · table_h[r − row_i + H − 1] and ``col`` (..., H·W, W) likewise for key column c:
+    the logit of key j is row[i, row_j] + col[i, col_j].
+    """
+    rows = table_h[..., relative_index(height, q.device), :]  # (*lead, H_q, H_k, d)
+    cols = table_w[..., relative_index(width, q.device), :]  # (*lead, W_q, W_k, d)
+    grid = q.unflatten(-2, (height, width))  # (..., H, W, d)
+    row = grid @ rows.transpose(-1, -2)  # batched over the query row: (..., H, W, H_k)
+    col = (grid.transpose(-3, -2) @ cols.transpose(-1, -2)).transpose(-3, -2)  # (..., H, W, W_k)
+    return row.flatten(-3, -2), col.flatten(-3, -2)
+
+
+def relative_logits(q: Tensor, table_h: Tensor, table_w: Tensor, height: int, width: int) -> Tensor:
+    """The full (..., H·W, H·W) relative-position logits; see ``relative_axis_logits``."""
+    row, col = relative_axis_logits(q, table_h, table_w, height, width)
+    return (row.unsqueeze(-1) + col.unsqueeze(-2)).flatten(-2)
+
+
+def relative_attention(
+    q: Tensor, k: Tensor, v: Tensor, table_h: Tensor, table_w: Tensor, height: int, width: int
+) -> Tensor:
+    """softmax(q·kᵀ + relative logits) · v over the H·W cells of one map.
+
+    ``q`` (..., H·W, d_k) must already carry the 1/√d_k scale (the relative logits use the scaled query,
+    as in the paper's Eq. (1)); ``k`` (..., H·W, d_k) and ``v`` (..., H·W, d_v) broadcast against ``q`` in
+    their leading dims. Returns (..., H·W, d_v).
+
+    The relative terms ride along in the one logits matmul: queries gain their H row and W column
+    logits, keys a one-hot of their row and column, so q'·k'ᵀ = q·kᵀ + row[row_j] + col[col_j] without
+    ever materialising the (H·W)² relative tensor (a large saving when d_k is small, as in SAA).
+    """
+    row, col = relative_axis_logits(q, table_h, table_w, height, width)
+    cells = torch.arange(height * width, device=k.device)
+    where = torch.cat([F.one_hot(cells // width, height), F.one_hot(cells % width, width)], dim=-1)
+    where = where.to(k.dtype).expand(*k.shape[:-1], height + width)
+    logits = torch.cat([q, row, col], dim=-1) @ torch.cat([k, where], dim=-1).transpose(-1, -2)
+    return F.softmax(logits, dim=-1) @ v
+
+
+def relative_attention_over_frames(
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+    weights: Tensor,
+    table_h: Tensor,
+    table_w: Tensor,
+    height: int,
+    width: int,
+) -> Tensor:
+    """Σ_l weights_l · relative_attention(q, k_l, v_l): one query map against L key/value maps at once.
+
+    ``q`` (..., H·W, d_k) scaled as for ``relative_attention``; ``k`` (..., L, H·W, d_k) and ``v``
+    (..., L, H·W, d_v); ``weights`` broadcasts to (..., L). Each map gets its own softmax, but all L run
+    as one matmul against the L·H·W keys, the relative logits are computed once for all maps, and the
+    weighted sum over maps is folded into the value matmul
+    (Σ_l w_l·S_l·V_l = [S_1 … S_L]·[w_1·V_1; …; w_L·V_L]). Returns (..., H·W, d_v).
+    """
+    lags, cells = k.shape[-3], k.shape[-2]
+    logits = (q @ k.flatten(-3, -2).transpose(-1, -2)).unflatten(-1, (lags, cells))  # (..., P, L, P)
+    logits = logits + relative_logits(q, table_h, table_w, height, width).unsqueeze(-2)
+    probs = F.softmax(logits, dim=-1)
+    return probs.flatten(-2) @ (v * weights[..., :, None, None]).flatten(-3, -2)

@@ -1,0 +1,254 @@
+"""PredNet (Lotter et al. 2016) and its TAAConvLSTM / SAAConvLSTM variants (Lange et al. 2020).
+
+Per layer l and step t (paper appendix, Eq. 9):
+
+    R_l^t = ConvLSTM([E_l^{t-1}, Upsample(R_{l+1}^t)], R_l^{t-1})      top-down, from the top layer
+    Â_l^t = ReLU(Conv(R_l^t))              (layer 0 also clipped at ``pixel_max``: Â_0^t is the prediction)
+    E_l^t = [ReLU(A_l^t − Â_l^t), ReLU(Â_l^t − A_l^t)]                  bottom-up
+    A_0^t = x_t,  A_{l+1}^t = MaxPool(ReLU(Conv(E_l^t)))
+
+The plain ConvLSTM (all layers of ``prednet``) has sigmoid gates, no peepholes and no forget bias, like
+the reference, with its four gate convolutions fused into one over [E, Upsample(R_{l+1}), R_{t-1}].
+
+So prediction t is Â_0^t, made from frames < t; prediction 0 comes from the all-zero initial state.
+``model(frames, n_context, return_errors=True)`` also returns the per-layer mean errors (B, T, L).
+From step ``n_context`` on, the target A_0^t is the model's previous prediction Â_0^{t-1} instead of
+x_t (both channels, no constraint on m_O + m_F), as in the reference and Lotter et al.'s
+``extrap_start_time``: frames ≥ ``n_context`` are never read.
+
+Â and A convolutions start with zero biases, as in Lotter et al.'s Keras code (PyTorch's default
+uniform bias often leaves the 2-channel Â_0 negative everywhere, so no layer-0 parameter would learn).
+
+Paper configuration (input 2×128×128, stacks 2/48/96/192, 3×3 filters): ``prednet`` 6,912,766
+parameters; ``prednet_taa`` 7,222,094; ``prednet_saa`` 6,705,118 without and 6,711,118 with its 6,000
+relative-table parameters (the reference's figure leaves them out because it never learned them).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from functools import partial
+from typing import Any
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+
+from models._registry import register_model
+from models.attention import SAAConvLSTMCell, TAAConvLSTMCell
+from models.layers import ConvLSTMCell
+
+CellFactory = Callable[[int, int, int, tuple[int, int]], nn.Module]
+"""(in_channels, hidden_channels, kernel_size, (H, W)) → a cell with ``zero_state`` and ``forward``."""
+
+
+def _plain_cell(in_channels: int, hidden: int, kernel: int, size: tuple[int, int]) -> nn.Module:
+    return ConvLSTMCell(in_channels, hidden, kernel)
+
+
+class PredNet(nn.Module):
+    """Stacked predictive-coding network; ``cells`` swaps in other recurrent cells at chosen layers."""
+
+    def __init__(
+        self,
+        *,
+        stack_sizes: Sequence[int] = (2, 48, 96, 192),
+        r_stack_sizes: Sequence[int] | None = None,
+        a_filter_sizes: Sequence[int] = (3, 3, 3),
+        ahat_filter_sizes: Sequence[int] = (3, 3, 3, 3),
+        r_filter_sizes: Sequence[int] = (3, 3, 3, 3),
+        input_size: tuple[int, int] = (128, 128),
+        pixel_max: float = 1.0,
+        cells: Mapping[int, CellFactory] | None = None,
+    ) -> None:
+        super().__init__()
+        a_sizes = tuple(stack_sizes)
+        r_sizes = tuple(r_stack_sizes) if r_stack_sizes is not None else a_sizes
+        n = len(a_sizes)
+        if n < 1 or len(r_sizes) != n or len(ahat_filter_sizes) != n or len(r_filter_sizes) != n:
+            raise ValueError("stack_sizes, r_stack_sizes, ahat_ and r_filter_sizes need one entry per layer")
+        if len(a_filter_sizes) != n - 1:
+            raise ValueError(f"a_filter_sizes needs {n - 1} entries (one per layer below the top)")
+        height, width = input_size
+        if height % 2 ** (n - 1) or width % 2 ** (n - 1):
+            raise ValueError(f"input_size {input_size} must be divisible by 2**{n - 1} for {n} layers")
+        cells = dict(cells or {})
+        if not set(cells) <= set(range(n)):
+            raise ValueError(f"cell layers {sorted(cells)} outside 0 … {n - 1}")
+        self.stack_sizes, self.r_stack_sizes = a_sizes, r_sizes
+        self.input_size, self.pixel_max = (height, width), pixel_max
+        self.cells = nn.ModuleList()
+        self.ahat_convs = nn.ModuleList()
+        self.a_convs = nn.ModuleList()
+        for layer in range(n):
+            size = (height >> layer, width >> layer)
+            top_down = r_sizes[layer + 1] if layer < n - 1 else 0
+            factory = cells.get(layer, _plain_cell)
+            in_channels = 2 * a_sizes[layer] + top_down
+            self.cells.append(factory(in_channels, r_sizes[layer], r_filter_sizes[layer], size))
+            k = ahat_filter_sizes[layer]
+            self.ahat_convs.append(nn.Conv2d(r_sizes[layer], a_sizes[layer], k, padding=k // 2))
+            if layer < n - 1:
+                k = a_filter_sizes[layer]
+                self.a_convs.append(nn.Conv2d(2 * a_sizes[layer], a_sizes[layer + 1], k, padding=k // 2))
+        for conv in (*self.ahat_convs, *self.a_convs):
+            # Zero biases, as in Lotter et al.'s Keras PredNet: with PyTorch's default uniform bias the
+            # small Â_0 pre-activations often start negative everywhere, so ReLU kills the whole output
+            # and every layer-0 parameter gets no gradient.
+            nn.init.zeros_(conv.bias)
+
+    @property
+    def n_layers(self) -> int:
+        """Number of prediction cells."""
+        return len(self.stack_sizes)
+
+    def forward(
+        self, frames: Tensor, n_context: int, return_errors: bool = False
+    ) -> Tensor | tuple[Tensor, Tensor]:
+        """(B, T, C, H, W) frames → (B, T, C, H, W) predictions [, (B, T, n_layers) mean errors].
+
+        ``errors[:, t, l]`` is the mean of E_l^t over channels and cells, the quantity of the "t+1"
+        error-mode loss; it compares against the frames while t < n_context and against the model's
+        own previous prediction afterwards.
+        """
+        b, steps, channels, height, width = frames.shape
+        if channels != self.stack_sizes[0] or (height, width) != self.input_size:
+            raise ValueError(
+                f"expected frames (B, T, {self.stack_sizes[0]}, {self.input_size[0]}, {self.input_size[1]}), "
+                f"got {tuple(frames.shape)}"
+            )
+        if not 1 <= n_context <= steps:
+            raise ValueError(f"n_context must be in 1 … T = {steps}, got {n_context}")
+        sizes = [(height >> layer, width >> layer) for layer in range(self.n_layers)]
+        states = [
+            cell.zero_state(b, *size, like=frames) for cell, size in zip(self.cells, sizes, strict=True)
+        ]
+        errors = [frames.new_zeros(b, 2 * a, *size) for a, size in zip(self.stack_sizes, sizes, strict=True)]
+        predictions: list[Tensor] = []
+        mean_errors: list[Tensor] = []
+        for t in range(steps):
+            for layer in reversed(range(self.n_layers)):
+                x = errors[layer]
+                if layer < self.n_layers - 1:
+                    up = F.interpolate(states[layer + 1].h, scale_factor=2.0, mode="nearest")
+                    x = torch.cat([x, up], dim=1)
+                states[layer] = self.cells[layer](x, states[layer])
+            target = frames[:, t] if t < n_context else predictions[-1]
+            for layer in range(self.n_layers):
+                ahat = F.relu(self.ahat_convs[layer](states[layer].h))
+                if layer == 0:
+                    ahat = ahat.clamp(max=self.pixel_max)
+                    predictions.append(ahat)
+                    if t == steps - 1 and not return_errors:
+                        break  # the last errors would only feed a step that never comes
+                errors[layer] = F.relu(torch.cat([target - ahat, ahat - target], dim=1))
+                if layer < self.n_layers - 1:
+                    target = F.max_pool2d(F.relu(self.a_convs[layer](errors[layer])), 2)
+            if return_errors:
+                mean_errors.append(torch.stack([e.mean(dim=(1, 2, 3)) for e in errors], dim=1))
+        out = torch.stack(predictions, dim=1)
+        if return_errors:
+            return out, torch.stack(mean_errors, dim=1)
+        return out
+
+
+def _attention_channels(fraction: float, channels: int, name: str) -> int:
+    """d_k or d_v from the paper's "fraction of the layer's hidden units" (0.25)."""
+    value = round(fraction * channels)
+    if not 0 < fraction <= 1 or value < 1:
+        raise ValueError(f"{name} = {fraction} must be a fraction in (0, 1] giving ≥ 1 channel of {channels}")
+    return value
+
+
+def _cells_at(
+    layers: Sequence[int], n_layers: int, make: Callable[[int], CellFactory]
+) -> dict[int, CellFactory]:
+    chosen = sorted(set(int(layer) for layer in layers))
+    if not chosen or chosen[0] < 0 or chosen[-1] >= n_layers:
+        raise ValueError(f"attention_layers {tuple(layers)} must be non-empty and within 0 … {n_layers - 1}")
+    return {layer: make(layer) for layer in chosen}
+
+
+@register_model
+def prednet(**options: Any) -> PredNet:
+    """PredNet at the paper's configuration; keywords are those of ``PredNet`` (stack and filter sizes,
+    ``input_size``, ``pixel_max``). 6,912,766 parameters at the defaults."""
+    return PredNet(**options)
+
+
+@register_model
+def prednet_taa(
+    *,
+    attention_layers: Sequence[int] = (3,),
+    heads: int = 4,
+    horizon: int = 4,
+    d_k: float = 0.25,
+    d_v: float = 0.25,
+    lags: str | Sequence[int] = "uniform",
+    forget_bias: float = 1.0,
+    recompute_attention: bool = True,
+    **options: Any,
+) -> PredNet:
+    """PredNet with TAAConvLSTM at ``attention_layers`` (0-based; default: the top layer).
+
+    ``heads`` N_h, ``horizon`` H_a, ``d_k``/``d_v`` per head as a fraction of the layer's channels,
+    ``lags`` "uniform" over the last 10 steps (9, 7, 4, 2 for H_a = 4) or "recent" (the H_a most recent)
+    or explicit ints; ``recompute_attention`` trades a second attention forward for not keeping the
+    logits for backward; other keywords as for ``PredNet``. 7,222,094 parameters at the defaults.
+    """
+    r_sizes = options.get("r_stack_sizes") or options.get("stack_sizes") or (2, 48, 96, 192)
+
+    def make(layer: int) -> CellFactory:
+        return partial(
+            _taa_cell,
+            heads=heads,
+            d_k=_attention_channels(d_k, r_sizes[layer], "d_k"),
+            d_v=_attention_channels(d_v, r_sizes[layer], "d_v"),
+            horizon=horizon,
+            lags=lags,
+            forget_bias=forget_bias,
+            recompute_attention=recompute_attention,
+        )
+
+    return PredNet(cells=_cells_at(attention_layers, len(r_sizes), make), **options)
+
+
+@register_model
+def prednet_saa(
+    *,
+    attention_layers: Sequence[int] = (2, 3),
+    heads: int = 4,
+    d_k: float = 0.25,
+    d_v: float = 0.25,
+    forget_bias: float = 1.0,
+    recompute_attention: bool = True,
+    **options: Any,
+) -> PredNet:
+    """PredNet with SAAConvLSTM at ``attention_layers`` (0-based; default: layers 3 and 4 of the paper).
+
+    ``d_k``/``d_v`` are fractions of the layer's channels, split across ``heads``; ``recompute_attention``
+    as for ``prednet_taa``; other keywords as for ``PredNet``. 6,711,118 parameters at the defaults: the
+    reference's 6,705,118 plus 6,000 in the relative tables, which are learned here.
+    """
+    r_sizes = options.get("r_stack_sizes") or options.get("stack_sizes") or (2, 48, 96, 192)
+
+    def make(layer: int) -> CellFactory:
+        return partial(
+            _saa_cell,
+            heads=heads,
+            d_k=_attention_channels(d_k, r_sizes[layer], "d_k"),
+            d_v=_attention_channels(d_v, r_sizes[layer], "d_v"),
+            forget_bias=forget_bias,
+            recompute_attention=recompute_attention,
+        )
+
+    return PredNet(cells=_cells_at(attention_layers, len(r_sizes), make), **options)
+
+
+def _taa_cell(in_channels: int, hidden: int, kernel: int, size: tuple[int, int], **kw: Any) -> nn.Module:
+    return TAAConvLSTMCell(in_channels, hidden, kernel, size=size, **kw)
+
+
+def _saa_cell(in_channels: int, hidden: int, kernel: int, size: tuple[int, int], **kw: Any) -> nn.Module:
+    return SAAConvLSTMCell(in_channels, hidden, kernel, size=size, **kw)

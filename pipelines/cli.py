@@ -1,0 +1,170 @@
+"""``train-models``: fit, evaluate, compare and predict; argument parsing only, the work is in pipelines/."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(
+    name="train-models",
+    help="Train environment-prediction models on gridgen shards and report the paper's metrics.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _fail(exc: Exception) -> None:
+    typer.echo(f"error: {exc}", err=True)
+    raise typer.Exit(2)
+
+
+@app.command(rich_help_panel="Training")
+def fit(
+    data: str = typer.Option(None, "--data", help="Folder (or file) of shards."),
+    model: str = typer.Option(None, "--model", help="Registered model name (see `train-models models`)."),
+    out: Path = typer.Option(..., "--out", help="Run folder: config, logs, checkpoints, final weights."),
+    config: Path = typer.Option(None, "--config", help="TOML file of TrainConfig keys."),
+    preset: str = typer.Option("reference", "--preset", help="reference (100 epochs) | paper (200) | quick."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoints/last.pt."),
+    overrides: list[str] = typer.Argument(
+        None, help="key=value overrides, e.g. epochs=10 model_kwargs.heads=2"
+    ),
+) -> None:
+    """Train with the paper's two-stage protocol (t+1, then t+5); the best validation weights are kept."""
+    from pipelines.train import (
+        TrainConfigError,
+        TrainingDiverged,
+        config_for_resume,
+        load_train_config,
+        train,
+    )
+
+    options = {"data": data, "model": model, "out": str(out)}
+    try:
+        if resume:
+            if config is not None or preset != "reference":
+                raise TrainConfigError("--resume reads OUT/config.toml; do not pass --config or --preset")
+            cfg = config_for_resume(out, overrides, **options)
+        else:
+            cfg = load_train_config(
+                config, overrides, preset=preset, base={k: v for k, v in options.items() if v is not None}
+            )
+        run = train(cfg, resume=resume)
+    except (TrainConfigError, TrainingDiverged, FileNotFoundError) as exc:
+        _fail(exc)
+    typer.echo(f"trained {cfg.model}: {run / 'model.safetensors'}")
+
+
+@app.command(rich_help_panel="Training")
+def models() -> None:
+    """List the registered model names."""
+    import models as zoo
+
+    typer.echo("\n".join(zoo.names()))
+
+
+@app.command(rich_help_panel="Training")
+def config(
+    preset: str = typer.Option("reference", "--preset", help="reference | paper | quick."),
+    config_file: Path = typer.Option(None, "--config", help="TOML file of TrainConfig keys."),
+    overrides: list[str] = typer.Argument(None, help="key=value overrides."),
+) -> None:
+    """Print the resolved training configuration as TOML."""
+    from pipelines.train import TrainConfigError, load_train_config
+
+    try:
+        typer.echo(load_train_config(config_file, overrides, preset=preset).to_toml(), nl=False)
+    except TrainConfigError as exc:
+        _fail(exc)
+
+
+@app.command(rich_help_panel="Evaluation")
+def evaluate(
+    checkpoint: Path = typer.Option(
+        ..., "--checkpoint", help="Run folder, best.pt/last.pt or model.safetensors."
+    ),
+    data: str = typer.Option(..., "--data", help="Folder (or file) of shards."),
+    out: Path = typer.Option(
+        None, "--out", help="Report folder (default: RUN/report of the checkpoint's run)."
+    ),
+    split: str = typer.Option(
+        "test", "--split", help="test | val | train | all (split from the run's config)."
+    ),
+    horizon: int = typer.Option(25, "--horizon", help="Frames to extrapolate (25 = 2.5 s at 10 Hz)."),
+    batch_size: int = typer.Option(4, "--batch-size", help="Windows per forward pass."),
+    max_windows: int = typer.Option(0, "--max-windows", help="Evaluate only the first N windows (0 = all)."),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
+    similarity: str = typer.Option(
+        "reference",
+        "--similarity",
+        help="Image Similarity mode: reference | absent_free (see pipelines.metrics).",
+    ),
+) -> None:
+    """MSE, Image Similarity and MOBBM (mean ± 95 % CI), at the training horizon and per frame."""
+    from pipelines.evaluate import evaluate as run_evaluate
+
+    try:
+        report = run_evaluate(
+            checkpoint,
+            data,
+            out,
+            split=split,
+            horizon=horizon,
+            batch_size=batch_size,
+            max_windows=max_windows,
+            device=device,
+            similarity=similarity,
+        )
+    except (ValueError, FileNotFoundError) as exc:
+        _fail(exc)
+    typer.echo(f"wrote {report}")
+
+
+@app.command(rich_help_panel="Evaluation")
+def compare(
+    runs: list[Path] = typer.Argument(..., help="Run folders or report folders (containing metrics.json)."),
+    out: Path = typer.Option(None, "--out", help="Write OUT.md and OUT.csv."),
+) -> None:
+    """Print the paper's table (model, #params, IS, MSE, ± 95 % CI) for several evaluated runs."""
+    from pipelines.evaluate import compare as run_compare
+
+    try:
+        typer.echo(run_compare(runs, out))
+    except (ValueError, FileNotFoundError) as exc:
+        _fail(exc)
+
+
+@app.command(rich_help_panel="Evaluation")
+def predict(
+    checkpoint: Path = typer.Option(
+        ..., "--checkpoint", help="Run folder, .pt checkpoint or model.safetensors."
+    ),
+    input: Path = typer.Option(..., "--input", help="Shard to predict from."),
+    out: Path = typer.Option(..., "--out", help="Output shard of predicted grids."),
+    n_context: int = typer.Option(None, "--n-context", help="Frames given per window (default: the run's)."),
+    horizon: int = typer.Option(None, "--horizon", help="Frames predicted per window (default: the run's)."),
+    stride: int = typer.Option(None, "--stride", help="Frames between window starts (default: horizon)."),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
+) -> None:
+    """Write the model's predicted grids as a shard (see pipelines.predict for the frame layout)."""
+    from pipelines.predict import predict_shard
+
+    try:
+        path = predict_shard(
+            checkpoint, input, out, n_context=n_context, horizon=horizon, stride=stride, device=device
+        )
+    except (ValueError, FileNotFoundError) as exc:
+        _fail(exc)
+    typer.echo(f"wrote {path}")
+
+
+def main() -> None:
+    """Entry point for ``python -m pipelines.cli`` (what torchrun starts)."""
+    app(prog_name="train-models")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

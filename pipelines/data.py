@@ -1,0 +1,223 @@
+"""Fixed-length windows of grid sequences from shards, split by log, as float32 tensors in [0, 1].
+
+A window is ``window`` consecutive frames of one log (the paper: 20 = 5 context + 15 target). Training
+windows start at every frame (stride 1), evaluation windows do not overlap (stride = window). Splits are
+made over whole logs, never inside one: either explicit lists of log names (the paper's KITTI split) or
+seeded ratios. HDF5 files are opened lazily in the process that reads them, so a dataset can be handed
+to DataLoader workers under fork, spawn or forkserver.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from gridgen.errors import ShardError
+from gridgen.shards import SHARD_BOX_DTYPE, Shard, dequantize_masses, find_shards
+
+SPLITS = ("train", "val", "test", "all")
+KITTI_VAL = ("2011_09_26_drive_0005", "2011_09_26_drive_0014")
+KITTI_TEST = ("2011_09_26_drive_0091", "2011_09_26_drive_0015")
+GRID_KEYS = ("grid_size", "resolution_m", "frame_mode")
+
+
+@dataclass(frozen=True)
+class SplitSpec:
+    """How logs are assigned to train/val/test: explicit lists when given, else seeded ratios."""
+
+    val_logs: tuple[str, ...] = ()
+    test_logs: tuple[str, ...] = ()
+    ratios: tuple[float, float, float] = (0.9, 0.02, 0.08)
+    seed: int = 123
+
+    @classmethod
+    def kitti(cls) -> SplitSpec:
+        """The paper's KITTI split: val = 2011_09_26 drives 0005, 0014; test = 0091, 0015."""
+        return cls(val_logs=KITTI_VAL, test_logs=KITTI_TEST)
+
+    @property
+    def explicit(self) -> bool:
+        return bool(self.val_logs or self.test_logs)
+
+    def assign(self, log_names: Sequence[str]) -> dict[str, list[str]]:
+        """Map each split name to its sorted log names (every log in exactly one split)."""
+        names = sorted(set(log_names))
+        if self.explicit:
+            val = [n for n in names if _matches(n, self.val_logs)]
+            test = [n for n in names if _matches(n, self.test_logs) and n not in val]
+            train = [n for n in names if n not in val and n not in test]
+            return {"train": train, "val": val, "test": test}
+        if len(self.ratios) != 3 or min(self.ratios) < 0 or not np.isclose(sum(self.ratios), 1.0):
+            raise ValueError(
+                f"split ratios must be three non-negative numbers summing to 1, got {self.ratios}"
+            )
+        order = list(np.random.default_rng(self.seed).permutation(len(names)))
+        n_val, n_test = _split_counts(len(names), self.ratios)
+        val = sorted(names[i] for i in order[:n_val])
+        test = sorted(names[i] for i in order[n_val : n_val + n_test])
+        train = sorted(names[i] for i in order[n_val + n_test :])
+        return {"train": train, "val": val, "test": test}
+
+
+def _matches(log_name: str, wanted: Sequence[str]) -> bool:
+    """A log matches a listed name exactly or up to KITTI's ``_sync``/``_extract`` suffix."""
+    stem = log_name.removesuffix("_sync").removesuffix("_extract")
+    return log_name in wanted or stem in wanted
+
+
+def _split_counts(n_logs: int, ratios: Sequence[float]) -> tuple[int, int]:
+    """Numbers of val and test logs; each non-zero ratio gets at least one log while train keeps one."""
+    counts = []
+    for r in ratios[1:]:
+        k = int(round(r * n_logs))
+        if r > 0 and k == 0 and n_logs - sum(counts) > 1:
+            k = 1
+        counts.append(k)
+    while sum(counts) >= n_logs and sum(counts) > 0:
+        counts[int(np.argmax(counts))] -= 1
+    return counts[0], counts[1]
+
+
+def resolve_shards(source: str | Path | Sequence[str | Path]) -> list[Path]:
+    """A directory (searched recursively), one shard file, or a list of either → shard paths."""
+    items = [source] if isinstance(source, (str, Path)) else list(source)
+    paths: list[Path] = []
+    for item in items:
+        found = find_shards(item)
+        if not found:
+            raise ShardError(f"{item}: no shards found")
+        paths.extend(found)
+    return paths
+
+
+class GridSequences(Dataset):
+    """Windows of ``window`` frames within one log; item = dict(frames (T, 2, H, W) float32, log, start).
+
+    With ``with_boxes`` an item also carries ``boxes``: the shard's box table rows of the window's frames,
+    their ``frame`` column made relative to the window start. Use :func:`collate_windows` in a DataLoader.
+    """
+
+    def __init__(
+        self,
+        source: str | Path | Sequence[str | Path],
+        *,
+        window: int = 20,
+        stride: int | None = None,
+        split: str = "all",
+        split_spec: SplitSpec | None = None,
+        with_boxes: bool = False,
+    ) -> None:
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        self.window = window
+        self.stride = stride if stride is not None else (1 if split == "train" else window)
+        if self.stride < 1:
+            raise ValueError(f"stride must be >= 1, got {self.stride}")
+        self.split = split
+        self.with_boxes = with_boxes
+        shards = [Shard(p) for p in resolve_shards(source)]
+        check_same_grid(shards)
+        self.grid = {k: shards[0].attrs[k] for k in GRID_KEYS} if shards else {}
+        if split != "all":
+            chosen = set((split_spec or SplitSpec()).assign([s.log_name for s in shards])[split])
+            shards = [s for s in shards if s.log_name in chosen]
+        self.shards = shards
+        index = [
+            (i, start) for i, s in enumerate(shards) for start in range(0, len(s) - window + 1, self.stride)
+        ]
+        self._index = np.array(index, dtype=np.int64).reshape(-1, 2)
+        self._pid = os.getpid()
+        self._boxes: dict[int, np.ndarray] = {}
+
+    @property
+    def log_names(self) -> list[str]:
+        return [s.log_name for s in self.shards]
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def window_at(self, idx: int) -> tuple[str, int]:
+        """(log name, start frame) of window ``idx``, without reading it."""
+        i, start = (int(v) for v in self._index[idx])
+        return self.shards[i].log_name, start
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_boxes"] = {}
+        return state
+
+    def _shard(self, i: int) -> Shard:
+        """Shard ``i``, reopened in a process that did not open it (a forked worker inherits no handle)."""
+        if self._pid != os.getpid():
+            self.shards = [_fresh(s) for s in self.shards]
+            self._boxes = {}
+            self._pid = os.getpid()
+        return self.shards[i]
+
+    def __getitem__(self, idx: int) -> dict[str, Any]:
+        i, start = (int(v) for v in self._index[idx])
+        shard = self._shard(i)
+        stop = start + self.window
+        item: dict[str, Any] = {
+            "frames": torch.from_numpy(dequantize_masses(shard.masses(start, stop))),
+            "log": shard.log_name,
+            "start": start,
+        }
+        if self.with_boxes:
+            item["boxes"] = self._window_boxes(i, start, stop)
+        return item
+
+    def _window_boxes(self, i: int, start: int, stop: int) -> np.ndarray:
+        if i not in self._boxes:
+            self._boxes[i] = self._shard(i).boxes
+        table = self._boxes[i]
+        rows = table[(table["frame"] >= start) & (table["frame"] < stop)].copy()
+        rows["frame"] -= start
+        return rows
+
+
+def _fresh(shard: Shard) -> Shard:
+    """A copy of ``shard`` without its open file (the parent's handle is not usable after fork)."""
+    copy = Shard.__new__(Shard)
+    copy.__dict__.update(shard.__getstate__())
+    return copy
+
+
+def check_same_grid(shards: Sequence[Shard]) -> None:
+    """Refuse shards whose grid size, resolution or frame mode differ from the first, naming the shard."""
+    if not shards:
+        return
+    ref = shards[0]
+    for shard in shards[1:]:
+        for key in GRID_KEYS:
+            if shard.attrs[key] != ref.attrs[key]:
+                raise ShardError(
+                    f"{shard.path}: {key} = {shard.attrs[key]!r} differs from {ref.attrs[key]!r} in "
+                    f"{ref.path}; a dataset cannot mix grid configurations"
+                )
+
+
+def collate_windows(batch: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stack frames to (B, T, 2, H, W); keep logs, starts and per-sample box tables as lists."""
+    out: dict[str, Any] = {
+        "frames": torch.stack([b["frames"] for b in batch]),
+        "log": [b["log"] for b in batch],
+        "start": torch.tensor([b["start"] for b in batch]),
+    }
+    if "boxes" in batch[0]:
+        out["boxes"] = [b["boxes"] for b in batch]
+    return out
+
+
+def empty_box_table() -> np.ndarray:
+    """A box table with no rows (the shard format's dtype)."""
+    return np.zeros(0, dtype=SHARD_BOX_DTYPE)

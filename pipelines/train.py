@@ -1,0 +1,875 @@
+"""The paper's two-stage training protocol in one file; every switch is a field of ``TrainConfig``.
+
+Stage "t+1" (teacher forced). PredNet variants (models whose forward takes ``return_errors``) minimise
+the error-mode loss Σ_t w_t · Σ_l λ_l · mean(E_l,t) with λ = ``layer_weights`` = [1, 0, 0, 0],
+w_t = 0 for t < n_context and 1/(T − n_context) after; other models minimise the equivalent next-frame
+loss 0.5 · mean|x − x̂| over frames n_context..T−1 with every frame given (n_context = T).
+lr(it) = t1_lr · min(t1_warmup · it, exp(−t1_decay · it)) = 5e-4 · min(2e-4 · it, exp(−5e-5 · it)).
+
+Stage "t+5" (extrapolation), initialised from the best "t+1" weights: the model sees frames
+0..n_context−1 and feeds its own predictions after; loss 0.5 · mean|x − x̂| over frames n_context..T−1;
+lr = t5_lr (1e-4), then t5_lr_late (1e-5) from epoch round(t5_drop_at · epochs) (75 of 100).
+
+Both stages: Adam (0.9, 0.98, eps 1e-9), ``epochs`` × ``iterations`` optimiser steps of ``batch_size``
+windows, seed 123; after each epoch the stage's loss on the validation logs picks the best checkpoint.
+The reference scripts run 100 epochs per stage, the paper's text says 200: ``--preset paper``.
+An epoch's window order is a pure function of (seed, stage, epoch), so a run resumed from its last
+checkpoint (``--resume``, after any crash, SIGKILL included) ends with the same weights as one that was
+never interrupted.
+
+Run folder: ``config.toml`` (the resolved configuration), ``log.csv`` (step, stage, epoch, loss, lr,
+samples_per_s), ``val.csv``, ``checkpoints/last.pt`` (every epoch, written atomically),
+``checkpoints/best_t+1.pt``, ``best_t+5.pt``, and at the end ``best.pt`` + ``model.safetensors`` (+
+``model.json``: name and build arguments) with the best weights of the last stage.
+
+Devices: ``device = "auto"`` takes CUDA when present (bf16 autocast under ``precision = "auto"``,
+``compile = true`` for torch.compile), else the CPU in float32. Started by ``torchrun`` (WORLD_SIZE > 1)
+it trains with DistributedDataParallel (NCCL on CUDA, gloo on CPU): each process takes its share of an
+epoch's windows, so the effective batch is ``batch_size`` × world size; rank 0 writes the run folder.
+
+Commands (the full paper protocol on a GPU; the quick preset on a CPU)::
+
+    gridgen convert ... --out shards/                       # KITTI raw drives → shards
+    train-models fit --data shards/ --model prednet_taa --out runs/taa
+    train-models fit --data shards/ --model prednet_taa --out runs/taa --preset paper   # 200 epochs
+    torchrun --nproc_per_node 4 -m pipelines.cli fit --data shards/ --model prednet_taa --out runs/taa
+    train-models fit --data shards/ --model prednet --out runs/quick --preset quick
+    train-models fit --out runs/taa --resume                 # continue a killed run
+    train-models evaluate --checkpoint runs/taa --data shards/          # → runs/taa/report/
+    train-models compare runs/taa runs/prednet --out reports/table       # → table.md, table.csv
+    train-models config --preset quick model=prednet_taa                # print the resolved config
+
+Expected time for the full protocol (2 stages × 100 epochs × 500 iterations = 100,000 optimiser steps
+of one 20-frame 128 × 128 window, plus a validation pass per epoch): not yet measured on a GPU. A rough
+estimate for PredNet under bf16 on one current data-centre GPU is 0.05–0.1 s per step, i.e. 1.5–3 h
+(TAA and SAA more, the 200-epoch paper preset twice as long); the 20-step recurrence at batch 1 is
+launch-bound, so ``compile = true`` is worth trying there. On CPUs use the quick preset:
+``--preset quick`` (2 stages × 2 epochs × 25 steps, PredNet stacks (2, 16, 32, 64) and quarter-width
+baselines, faster "t+1" warm-up, 4 validation windows) trains in a few minutes on 2 cores at
+128 × 128 with the loss going down; it is a smoke test of the whole loop, not a reproduction.
+"""
+
+from __future__ import annotations
+
+import csv
+import inspect
+import json
+import math
+import os
+import random
+import sys
+import time
+from contextlib import nullcontext
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn as nn
+from torch.utils.data import DataLoader
+
+import models
+from pipelines.data import KITTI_TEST, KITTI_VAL, GridSequences, SplitSpec, _matches, collate_windows
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+STAGES = ("t+1", "t+5")
+SPLIT_MODES = ("auto", "kitti", "lists", "ratios")
+DEVICES = ("auto", "cpu", "cuda")
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+class TrainConfigError(ValueError):
+    """A training configuration value is invalid or unknown; the message names the key."""
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or infinite; the message names the step and the last good checkpoint."""
+
+
+@dataclass
+class TrainConfig:
+    """Every switch of a training run, with the reference scripts' values as defaults."""
+
+    # data
+    data: str = ""  # folder (or file) of shards
+    out: str = ""  # run folder
+    window: int = 20  # frames per training window: n_context + targets
+    n_context: int = 5  # frames given before the model extrapolates (0.5 s at 10 Hz)
+    split: str = "auto"  # auto (kitti when its drives are present, else ratios) | kitti | lists | ratios
+    val_logs: list[str] = field(default_factory=list)  # split = "lists"
+    test_logs: list[str] = field(default_factory=list)
+    split_ratios: list[float] = field(default_factory=lambda: [0.9, 0.02, 0.08])  # train, val, test
+    split_seed: int = 123
+    num_workers: int = 2  # DataLoader workers (0 = load in the training process)
+    val_windows: int = 0  # validate on the first N validation windows (0 = all)
+    # model
+    model: str = "prednet"
+    model_kwargs: dict[str, Any] = field(default_factory=dict)  # passed to models.build
+    # protocol
+    stages: list[str] = field(default_factory=lambda: list(STAGES))
+    epochs: int = 100  # per stage; reference scripts 100, paper text 200 (--preset paper)
+    iterations: int = 500  # optimiser steps per epoch
+    batch_size: int = 1
+    seed: int = 123
+    layer_weights: list[float] = field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0])  # λ_l, t+1 error loss
+    t1_lr: float = 5e-4
+    t1_warmup: float = 2e-4  # lr factor grows by this per step ...
+    t1_decay: float = 5e-5  # ... until exp(-t1_decay · step) is smaller
+    t5_lr: float = 1e-4
+    t5_lr_late: float = 1e-5
+    t5_drop_at: float = 0.75  # fraction of the stage's epochs after which t5_lr_late applies
+    adam_betas: list[float] = field(default_factory=lambda: [0.9, 0.98])
+    adam_eps: float = 1e-9
+    # system
+    device: str = "auto"  # auto | cpu | cuda
+    precision: str = "auto"  # auto (bf16 on CUDA, fp32 on CPU) | fp32 | bf16
+    compile: bool = False  # torch.compile the model
+    log_every: int = 10  # steps between log.csv rows
+    tensorboard: bool = False  # also write TensorBoard events (needs the tensorboard package)
+    progress: bool = True  # tqdm progress bar
+
+    def validate(self) -> TrainConfig:
+        """Check every value; raise TrainConfigError naming the first bad key."""
+        _need(self.window >= 2, "window", "must be >= 2")
+        _need(1 <= self.n_context < self.window, "n_context", "must be in [1, window)")
+        _need(self.split in SPLIT_MODES, "split", f"must be one of {SPLIT_MODES}")
+        _need(
+            len(self.split_ratios) == 3 and min(self.split_ratios) >= 0,
+            "split_ratios",
+            "must be 3 numbers >= 0",
+        )
+        _need(math.isclose(sum(self.split_ratios), 1.0), "split_ratios", "must sum to 1")
+        _need(self.num_workers >= 0, "num_workers", "must be >= 0")
+        _need(self.val_windows >= 0, "val_windows", "must be >= 0")
+        _need(self.model in models.names(), "model", f"must be one of {', '.join(models.names())}")
+        _need(
+            len(self.stages) >= 1
+            and all(s in STAGES for s in self.stages)
+            and len(set(self.stages)) == len(self.stages),
+            "stages",
+            f"must be distinct entries of {STAGES}",
+        )
+        _need(self.stages == sorted(self.stages, key=STAGES.index), "stages", "must be in the order t+1, t+5")
+        for key in ("epochs", "iterations", "batch_size", "log_every"):
+            _need(getattr(self, key) >= 1, key, "must be >= 1")
+        _need(len(self.layer_weights) >= 1 and min(self.layer_weights) >= 0, "layer_weights", "must be >= 0")
+        for key in ("t1_lr", "t1_warmup", "t5_lr", "t5_lr_late", "adam_eps"):
+            _need(getattr(self, key) > 0, key, "must be > 0")
+        _need(self.t1_decay >= 0, "t1_decay", "must be >= 0")
+        _need(0.0 <= self.t5_drop_at <= 1.0, "t5_drop_at", "must be in [0, 1]")
+        _need(
+            len(self.adam_betas) == 2 and all(0 <= b < 1 for b in self.adam_betas),
+            "adam_betas",
+            "must be 2 in [0, 1)",
+        )
+        _need(self.device in DEVICES, "device", f"must be one of {DEVICES}")
+        _need(self.precision in PRECISIONS, "precision", f"must be one of {PRECISIONS}")
+        return self
+
+    def to_toml(self) -> str:
+        """The configuration as TOML that :func:`load_train_config` reads back."""
+        lines, tables = [], []
+        for key, value in asdict(self).items():
+            if isinstance(value, dict):
+                tables.append(f"[{key}]")
+                tables.extend(f"{k} = {_toml(v)}" for k, v in value.items())
+            else:
+                lines.append(f"{key} = {_toml(value)}")
+        return "\n".join(lines + [""] + tables) + "\n"
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "reference": {},
+    "paper": {"epochs": 200},
+    "quick": {
+        "epochs": 2,
+        "iterations": 25,
+        "t1_lr": 2e-3,
+        "t1_warmup": 0.05,
+        "t1_decay": 2e-3,
+        "t5_lr": 5e-4,
+        "t5_lr_late": 1e-4,
+        "val_windows": 4,
+        "log_every": 5,
+    },
+}
+"""Named starting points applied before the file and the overrides; "quick" also shrinks the model."""
+
+QUICK_MODEL_KWARGS: dict[str, dict[str, Any]] = {
+    "prednet": {"stack_sizes": [2, 16, 32, 64]},
+    "prednet_taa": {"stack_sizes": [2, 16, 32, 64]},
+    "prednet_saa": {"stack_sizes": [2, 16, 32, 64]},
+    "convlstm": {"channels": [16, 32, 32]},
+    "predrnnpp": {"hidden": [16, 16, 16, 16]},
+    "cdna": {"lstm_channels": [8, 8, 16, 16, 32, 16, 8]},
+}
+"""Smaller models for ``--preset quick`` (about 1/4 of the paper's widths; attention keeps
+d_k = d_v = 0.25 × channels and 4 heads); explicit ``model_kwargs`` win."""
+
+
+def _need(condition: bool, key: str, message: str) -> None:
+    if not condition:
+        raise TrainConfigError(f"{key} {message}")
+
+
+def _toml(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} = {_toml(v)}" for k, v in value.items()) + "}"
+    return repr(value)
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``key=value`` → (key, value); the value is read as a TOML literal, else kept as a string."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise TrainConfigError(f"override {text!r}: expected key=value")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key.strip(), value
+
+
+def _coerce(key: str, value: Any, default: Any) -> Any:
+    """Check ``value`` against the type of the field's default, converting ints to floats where due."""
+    if isinstance(default, bool):
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return value.lower() == "true"
+        raise TrainConfigError(f"{key} must be true or false, got {value!r}")
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise TrainConfigError(f"{key} must be an integer, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise TrainConfigError(f"{key} must be a number, got {value!r}")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, (str, int, float)) or isinstance(value, bool):
+            raise TrainConfigError(f"{key} must be a string, got {value!r}")
+        return str(value)
+    if isinstance(default, list):
+        if isinstance(value, str):
+            value = [v for v in value.split(",") if v]
+        if not isinstance(value, list):
+            raise TrainConfigError(f"{key} must be a list, got {value!r}")
+        if default and isinstance(default[0], float):
+            return [_coerce(f"{key}[{i}]", v, 0.0) for i, v in enumerate(value)]
+        if default and isinstance(default[0], str) or key in ("val_logs", "test_logs"):
+            return [_coerce(f"{key}[{i}]", v, "") for i, v in enumerate(value)]
+        return value
+    if isinstance(default, dict):
+        if not isinstance(value, dict):
+            raise TrainConfigError(f"{key} must be a table, got {value!r}")
+        return dict(value)
+    return value
+
+
+def apply_settings(config: TrainConfig, settings: dict[str, Any], origin: str) -> TrainConfig:
+    """A copy with ``settings`` applied; ``model_kwargs.NAME`` keys set one build argument."""
+    defaults = {f.name: getattr(TrainConfig(), f.name) for f in fields(TrainConfig)}
+    updates: dict[str, Any] = {}
+    kwargs = dict(config.model_kwargs)
+    if "model_kwargs" in settings:
+        kwargs = _coerce(f"{origin}: model_kwargs", settings["model_kwargs"], {})
+    for key, value in settings.items():
+        if key == "model_kwargs":
+            continue
+        if key.startswith("model_kwargs."):
+            kwargs[key.removeprefix("model_kwargs.")] = value
+            continue
+        if key not in defaults:
+            raise TrainConfigError(f"{origin}: unknown key {key!r} (known: {', '.join(defaults)})")
+        updates[key] = _coerce(f"{origin}: {key}", value, defaults[key])
+    return replace(config, **updates, model_kwargs=kwargs)
+
+
+def load_train_config(
+    path: str | Path | None = None,
+    overrides: list[str] | dict[str, Any] | None = None,
+    *,
+    preset: str = "reference",
+    base: dict[str, Any] | None = None,
+) -> TrainConfig:
+    """Preset, then the TOML file, then ``base`` (CLI options), then ``key=value`` overrides; validated."""
+    if preset not in PRESETS:
+        raise TrainConfigError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
+    config = apply_settings(TrainConfig(), PRESETS[preset], f"preset {preset}")
+    if path is not None:
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError as exc:
+            raise TrainConfigError(f"{path}: no such configuration file") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise TrainConfigError(f"{path}: not valid TOML: {exc}") from exc
+        config = apply_settings(config, data, str(path))
+    if base:
+        config = apply_settings(config, base, "option")
+    if overrides:
+        pairs = dict(parse_override(o) for o in overrides) if isinstance(overrides, list) else dict(overrides)
+        config = apply_settings(config, pairs, "override")
+    if preset == "quick":
+        quick = QUICK_MODEL_KWARGS.get(config.model, {})
+        config = replace(config, model_kwargs={**quick, **config.model_kwargs})
+    return config.validate()
+
+
+# ----------------------------------------------------------------------------------------------- runtime
+
+
+@dataclass
+class Runtime:
+    """Where this process trains: device, precision, and its place in a torchrun job."""
+
+    device: torch.device
+    dtype: torch.dtype | None  # autocast dtype, None for plain float32
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world > 1
+
+
+def setup_runtime(config: TrainConfig) -> Runtime:
+    """Pick the device and precision; join the process group when started by torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    want_cuda = config.device == "cuda" or (config.device == "auto" and torch.cuda.is_available())
+    if want_cuda and not torch.cuda.is_available():
+        raise TrainConfigError("device = 'cuda' but CUDA is not available")
+    if want_cuda:
+        torch.cuda.set_device(local_rank)
+        device = torch.device("cuda", local_rank)
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+    else:
+        device = torch.device("cpu")
+    bf16 = config.precision == "bf16" or (config.precision == "auto" and device.type == "cuda")
+    if world > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return Runtime(device, torch.bfloat16 if bf16 else None, rank, world, local_rank)
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python, NumPy and torch (all devices)."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict[str, Any]:
+    """Python, NumPy and torch RNG states, for the checkpoint."""
+    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Inverse of :func:`rng_state`."""
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# ------------------------------------------------------------------------------------------------ pieces
+
+
+def make_split(config: TrainConfig, log_names: list[str]) -> SplitSpec:
+    """The split the configuration asks for ("auto": the paper's KITTI split if its drives are present)."""
+    if config.split == "lists":
+        return SplitSpec(val_logs=tuple(config.val_logs), test_logs=tuple(config.test_logs))
+    kitti_present = any(_matches(n, KITTI_VAL + KITTI_TEST) for n in log_names)
+    if config.split == "kitti" or (config.split == "auto" and kitti_present):
+        return SplitSpec.kitti()
+    return SplitSpec(ratios=tuple(config.split_ratios), seed=config.split_seed)
+
+
+def build_model(name: str, kwargs: dict[str, Any], grid_size: int) -> tuple[nn.Module, dict[str, Any]]:
+    """``models.build`` with the grid size filled in for models that fix their input size."""
+    kwargs = dict(kwargs)
+    model = models.build(name, **kwargs)
+    size = getattr(model, "input_size", None)
+    if size is not None and "input_size" not in kwargs and tuple(size) != (grid_size, grid_size):
+        kwargs["input_size"] = [grid_size, grid_size]
+        model = models.build(name, **kwargs)
+    return model, kwargs
+
+
+def has_error_mode(model: nn.Module) -> bool:
+    """True for models whose forward returns PredNet's per-layer errors on request."""
+    return "return_errors" in inspect.signature(model.forward).parameters
+
+
+def t1_lr_factor(config: TrainConfig, step: int) -> float:
+    """The "t+1" schedule: min(t1_warmup · step, exp(−t1_decay · step))."""
+    return min(config.t1_warmup * step, math.exp(-config.t1_decay * step))
+
+
+def t5_lr(config: TrainConfig, epoch: int) -> float:
+    """The "t+5" schedule: t5_lr, then t5_lr_late from epoch round(t5_drop_at · epochs)."""
+    return config.t5_lr if epoch < round(config.t5_drop_at * config.epochs) else config.t5_lr_late
+
+
+def frame_weights(window: int, n_context: int, device: torch.device) -> torch.Tensor:
+    """w_t: 0 before n_context, 1/(window − n_context) after."""
+    w = torch.zeros(window, device=device)
+    w[n_context:] = 1.0 / (window - n_context)
+    return w
+
+
+def stage_loss(
+    model: nn.Module, frames: torch.Tensor, stage: str, config: TrainConfig, error_mode: bool
+) -> torch.Tensor:
+    """The loss of one batch under ``stage`` (see the module docstring)."""
+    n_ctx, window = config.n_context, frames.shape[1]
+    if stage == "t+1" and error_mode:
+        _, errors = model(frames, window, return_errors=True)
+        errors = errors.float()
+        lam = layer_weights(config.layer_weights, errors.shape[-1]).to(errors.device, errors.dtype)
+        w = frame_weights(window, n_ctx, errors.device).to(errors.dtype)
+        return ((errors * lam).sum(-1) * w).sum(-1).mean()
+    predictions = model(frames, window if stage == "t+1" else n_ctx)
+    return 0.5 * (predictions[:, n_ctx:].float() - frames[:, n_ctx:]).abs().mean()
+
+
+def layer_weights(weights: list[float], n_layers: int) -> torch.Tensor:
+    """λ for a model with ``n_layers``; trailing zero weights beyond its depth are dropped."""
+    if len(weights) < n_layers:
+        weights = list(weights) + [0.0] * (n_layers - len(weights))
+    if any(w != 0 for w in weights[n_layers:]):
+        raise TrainConfigError(
+            f"layer_weights {weights} has non-zero weights beyond the model's {n_layers} layers"
+        )
+    return torch.tensor(weights[:n_layers])
+
+
+def epoch_order(seed: int, stage_index: int, epoch: int, n_windows: int, n_samples: int) -> np.ndarray:
+    """The windows of one epoch: successive seeded permutations, a pure function of its arguments."""
+    rng = np.random.default_rng([seed, stage_index, epoch])
+    reps = -(-n_samples // n_windows)
+    return np.concatenate([rng.permutation(n_windows) for _ in range(reps)])[:n_samples]
+
+
+def save_atomic(obj: Any, path: Path) -> None:
+    """torch.save to a temporary name, fsync, then rename: a crash never leaves a torn checkpoint."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as fh:
+        torch.save(obj, fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def unwrap(model: nn.Module) -> nn.Module:
+    """The plain module under DDP and torch.compile wrappers."""
+    while True:
+        if isinstance(model, nn.parallel.DistributedDataParallel):
+            model = model.module
+        elif hasattr(model, "_orig_mod"):
+            model = model._orig_mod
+        else:
+            return model
+
+
+class RunLog:
+    """log.csv (and TensorBoard when asked) for rank 0; rows past a resumed checkpoint are dropped."""
+
+    FIELDS = ("step", "stage", "epoch", "loss", "lr", "samples_per_s")
+
+    def __init__(self, run: Path, config: TrainConfig, resume_step: int | None) -> None:
+        self.path = run / "log.csv"
+        self.val_path = run / "val.csv"
+        if resume_step is None:
+            _write_csv(self.path, self.FIELDS, [])
+            _write_csv(self.val_path, ("stage", "epoch", "step", "val_loss", "best"), [])
+        else:
+            _truncate_csv(self.path, resume_step)
+            _truncate_csv(self.val_path, resume_step)
+        self.tb = None
+        if config.tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError as exc:
+                raise TrainConfigError(
+                    "tensorboard = true needs the tensorboard package (pip install 'gridgen[tensorboard]')"
+                ) from exc
+            self.tb = SummaryWriter(str(run / "tensorboard"))
+
+    def step(self, step: int, stage: str, epoch: int, loss: float, lr: float, rate: float) -> None:
+        with open(self.path, "a", newline="") as fh:
+            csv.writer(fh).writerow([step, stage, epoch, f"{loss:.6g}", f"{lr:.6g}", f"{rate:.4g}"])
+        if self.tb is not None:
+            self.tb.add_scalar(f"loss/{stage}", loss, step)
+            self.tb.add_scalar("lr", lr, step)
+            self.tb.add_scalar("samples_per_s", rate, step)
+
+    def val(self, stage: str, epoch: int, step: int, loss: float, best: bool) -> None:
+        with open(self.val_path, "a", newline="") as fh:
+            csv.writer(fh).writerow([stage, epoch, step, f"{loss:.6g}", int(best)])
+        if self.tb is not None:
+            self.tb.add_scalar(f"val/{stage}", loss, step)
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _write_csv(path: Path, header: tuple[str, ...], rows: list[list[Any]]) -> None:
+    with open(path, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(header)
+        writer.writerows(rows)
+
+
+def _truncate_csv(path: Path, last_step: int) -> None:
+    """Keep the header and the rows whose step is at most ``last_step``."""
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    col = rows[0].index("step")
+    _write_csv(path, tuple(rows[0]), [r for r in rows[1:] if int(r[col]) <= last_step])
+
+
+# -------------------------------------------------------------------------------------------- the loop
+
+
+class Trainer:
+    """Runs the stages of one configuration in one run folder, resuming from its last checkpoint."""
+
+    def __init__(self, config: TrainConfig, *, resume: bool = False) -> None:
+        self.config = config
+        self.run = Path(config.out)
+        self.ckpt_dir = self.run / "checkpoints"
+        self.rt = setup_runtime(config)
+        last = self.ckpt_dir / "last.pt"
+        if resume and not last.exists():
+            raise FileNotFoundError(f"{last}: nothing to resume (no checkpoint yet)")
+        self.state = torch.load(last, map_location="cpu", weights_only=False) if resume else None
+        if self.rt.main:
+            self.ckpt_dir.mkdir(parents=True, exist_ok=True)
+            (self.run / "config.toml").write_text(config.to_toml())
+        seed_everything(config.seed + self.rt.rank)
+        self.train_set, self.val_set = self._datasets()
+        grid = int(self.train_set.grid["grid_size"])
+        self.model, self.model_kwargs = build_model(config.model, config.model_kwargs, grid)
+        self.error_mode = has_error_mode(self.model)
+        self.model.to(self.rt.device)
+        self.net: nn.Module = self.model
+        if config.compile:
+            self.net = torch.compile(self.net)
+        if self.rt.distributed:
+            ids = [self.rt.local_rank] if self.rt.device.type == "cuda" else None
+            self.net = nn.parallel.DistributedDataParallel(self.net, device_ids=ids)
+        self.log = (
+            RunLog(self.run, config, self.state["step"] if self.state else None) if self.rt.main else None
+        )
+
+    def _datasets(self) -> tuple[GridSequences, GridSequences]:
+        c = self.config
+        everything = GridSequences(c.data, window=c.window)
+        spec = make_split(c, everything.log_names)
+        train = GridSequences(c.data, window=c.window, stride=1, split="train", split_spec=spec)
+        val = GridSequences(c.data, window=c.window, split="val", split_spec=spec)
+        if len(train) == 0:
+            raise TrainConfigError(
+                f"{c.data}: no training windows of {c.window} frames (logs: {everything.log_names})"
+            )
+        if len(val) == 0 and self.rt.main:
+            print(
+                f"warning: no validation windows in {c.data}; the last epoch counts as best", file=sys.stderr
+            )
+        return train, val
+
+    def _optimizer(self) -> torch.optim.Optimizer:
+        betas = (self.config.adam_betas[0], self.config.adam_betas[1])
+        return torch.optim.Adam(self.model.parameters(), lr=1.0, betas=betas, eps=self.config.adam_eps)
+
+    def _lr(self, stage: str, step_in_stage: int, epoch: int) -> float:
+        if stage == "t+1":
+            return self.config.t1_lr * t1_lr_factor(self.config, step_in_stage)
+        return t5_lr(self.config, epoch)
+
+    def _autocast(self):
+        if self.rt.dtype is None:
+            return nullcontext()
+        return torch.autocast(self.rt.device.type, dtype=self.rt.dtype)
+
+    def _loader(self, dataset: GridSequences, indices: list[int]) -> DataLoader:
+        return DataLoader(
+            dataset,
+            batch_size=self.config.batch_size,
+            sampler=indices,
+            num_workers=self.config.num_workers,
+            collate_fn=collate_windows,
+            pin_memory=self.rt.device.type == "cuda",
+        )
+
+    def fit(self) -> Path:
+        """Run (or finish) every stage; return the run folder."""
+        c, state = self.config, self.state
+        step = state["step"] if state else 0
+        if state is not None:
+            set_rng_state(state["rng"][self.rt.rank] if self.rt.rank < len(state["rng"]) else state["rng"][0])
+        first_stage = STAGES.index(state["stage"]) if state else 0
+        for stage in c.stages:
+            si = STAGES.index(stage)
+            if si < first_stage:
+                continue
+            resuming = state is not None and si == first_stage
+            start_epoch = state["epoch"] + 1 if resuming else 0
+            if resuming and start_epoch >= c.epochs:
+                continue
+            step = self._stage(stage, start_epoch, step, state if resuming else None)
+            state = None
+        self._finish()
+        return self.run
+
+    def _stage(self, stage: str, start_epoch: int, step: int, state: dict[str, Any] | None) -> int:
+        c, rt = self.config, self.rt
+        si = STAGES.index(stage)
+        optimizer = self._optimizer()
+        best = math.inf
+        if state is not None:
+            self.model.load_state_dict(state["model"])
+            optimizer.load_state_dict(state["optimizer"])
+            best = state["best_val"]
+        elif si > 0 and STAGES[si - 1] in c.stages:
+            previous = torch.load(
+                self.ckpt_dir / f"best_{STAGES[si - 1]}.pt", map_location="cpu", weights_only=False
+            )
+            self.model.load_state_dict(previous["model"])
+        n_samples = c.iterations * c.batch_size * rt.world
+        for epoch in range(start_epoch, c.epochs):
+            order = epoch_order(c.seed, si, epoch, len(self.train_set), n_samples)
+            mine = order[rt.rank :: rt.world].tolist()
+            step = self._epoch(stage, epoch, step, optimizer, mine)
+            val_loss = self.validate(stage)
+            improved = len(self.val_set) == 0 or val_loss < best
+            best = val_loss if improved else best
+            if self.log:  # before the checkpoint: a resume drops rows newer than its checkpoint
+                self.log.val(stage, epoch, step, val_loss, improved)
+            self._checkpoint(stage, epoch, step, optimizer, best, improved)
+        return step
+
+    def _epoch(
+        self, stage: str, epoch: int, step: int, optimizer: torch.optim.Optimizer, indices: list[int]
+    ) -> int:
+        c, rt = self.config, self.rt
+        self.net.train()
+        step_in_stage0 = epoch * c.iterations
+        bar = None
+        if c.progress and rt.main:
+            from tqdm import tqdm
+
+            bar = tqdm(
+                total=c.iterations, desc=f"{stage} epoch {epoch + 1}/{c.epochs}", unit="step", leave=False
+            )
+        tick = time.perf_counter()
+        for i, batch in enumerate(self._loader(self.train_set, indices)):
+            lr = self._lr(stage, step_in_stage0 + i, epoch)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            frames = batch["frames"].to(rt.device, non_blocking=True)
+            with self._autocast():
+                loss = stage_loss(self.net, frames, stage, c, self.error_mode)
+            self._check_finite(loss, step, stage, epoch, i)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            step += 1
+            now = time.perf_counter()
+            rate = c.batch_size * rt.world / max(now - tick, 1e-9)
+            tick = now
+            if self.log and step % c.log_every == 0:
+                self.log.step(step, stage, epoch, loss.item(), lr, rate)
+            if bar is not None:
+                bar.set_postfix(loss=f"{loss.item():.4g}", samples_s=f"{rate:.3g}")
+                bar.update()
+        if bar is not None:
+            bar.close()
+        return step
+
+    def _check_finite(self, loss: torch.Tensor, step: int, stage: str, epoch: int, i: int) -> None:
+        ok = torch.isfinite(loss.detach()).float()
+        if self.rt.distributed:
+            torch.distributed.all_reduce(ok, op=torch.distributed.ReduceOp.MIN)
+        if ok.item() < 1:
+            last = self.ckpt_dir / "last.pt"
+            kept = f"the last good checkpoint is {last}" if last.exists() else "no checkpoint was written yet"
+            raise TrainingDiverged(
+                f"loss is {loss.item()} at step {step + 1} (stage {stage}, epoch {epoch + 1}, "
+                f"iteration {i + 1}); stopping, {kept}"
+            )
+
+    @torch.no_grad()
+    def validate(self, stage: str) -> float:
+        """Mean stage loss over the validation windows (this process's share, summed over the job)."""
+        if len(self.val_set) == 0:
+            return math.nan
+        self.net.eval()
+        n = (
+            len(self.val_set)
+            if self.config.val_windows == 0
+            else min(self.config.val_windows, len(self.val_set))
+        )
+        mine = list(range(n))[self.rt.rank :: self.rt.world]
+        total = torch.zeros(2, dtype=torch.float64, device=self.rt.device)
+        for batch in self._loader(self.val_set, mine):
+            frames = batch["frames"].to(self.rt.device)
+            with self._autocast():
+                loss = stage_loss(unwrap(self.net), frames, stage, self.config, self.error_mode)
+            total += torch.tensor(
+                [loss.item() * len(frames), len(frames)], dtype=torch.float64, device=total.device
+            )
+        if self.rt.distributed:
+            torch.distributed.all_reduce(total)
+        return float(total[0] / total[1])
+
+    def _checkpoint(
+        self, stage: str, epoch: int, step: int, optimizer: torch.optim.Optimizer, best: float, improved: bool
+    ) -> None:
+        """last.pt every epoch (+ best_<stage>.pt when validation improved); all ranks' RNG states."""
+        rngs = [rng_state()]
+        if self.rt.distributed:
+            gathered: list[Any] = [None] * self.rt.world
+            torch.distributed.all_gather_object(gathered, rngs[0])
+            rngs = gathered
+        if self.rt.main:
+            state = {
+                "model": self.model.state_dict(),
+                "model_name": self.config.model,
+                "model_kwargs": self.model_kwargs,
+                "optimizer": optimizer.state_dict(),
+                "scheduler": {"stage": stage, "epoch": epoch, "lr": optimizer.param_groups[0]["lr"]},
+                "rng": rngs,
+                "data_order": {
+                    "seed": self.config.seed,
+                    "stage_index": STAGES.index(stage),
+                    "next_epoch": epoch + 1,
+                },
+                "stage": stage,
+                "epoch": epoch,
+                "step": step,
+                "best_val": best,
+                "config": asdict(self.config),
+            }
+            if improved:
+                save_atomic(state, self.ckpt_dir / f"best_{stage}.pt")
+            save_atomic(state, self.ckpt_dir / "last.pt")
+        if self.rt.distributed:
+            torch.distributed.barrier()
+
+    def _finish(self) -> None:
+        """best.pt, model.safetensors and model.json from the best checkpoint of the last stage."""
+        if self.rt.main:
+            best = torch.load(
+                self.ckpt_dir / f"best_{self.config.stages[-1]}.pt", map_location="cpu", weights_only=False
+            )
+            save_atomic(
+                {k: v for k, v in best.items() if k not in ("optimizer", "rng")}, self.run / "best.pt"
+            )
+            save_weights(
+                best["model"], best["model_name"], best["model_kwargs"], self.run / "model.safetensors"
+            )
+            if self.log:
+                self.log.close()
+        if self.rt.distributed:
+            torch.distributed.barrier()
+
+
+def save_weights(weights: dict[str, torch.Tensor], name: str, kwargs: dict[str, Any], path: Path) -> None:
+    """Weights as safetensors (name and build arguments in its metadata), plus ``model.json`` beside it."""
+    from safetensors.torch import save_file
+
+    meta = {"model_name": name, "model_kwargs": json.dumps(kwargs)}
+    tmp = path.with_name(f".{path.name}.tmp")
+    save_file({k: v.contiguous() for k, v in weights.items()}, str(tmp), metadata=meta)
+    os.replace(tmp, path)
+    (path.parent / "model.json").write_text(
+        json.dumps({"model_name": name, "model_kwargs": kwargs}, indent=2) + "\n"
+    )
+
+
+def load_trained(
+    path: str | Path, map_location: str | torch.device = "cpu"
+) -> tuple[nn.Module, dict[str, Any]]:
+    """A trained model from a run folder, a ``.pt`` checkpoint or a ``.safetensors`` file; (model, info)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "best.pt" if (path / "best.pt").exists() else path / "model.safetensors"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no checkpoint")
+    if path.suffix == ".safetensors":
+        from safetensors import safe_open
+        from safetensors.torch import load_file
+
+        with safe_open(str(path), "pt") as fh:
+            meta = fh.metadata() or {}
+        if "model_name" not in meta:
+            raise ValueError(f"{path}: no model_name in the safetensors metadata")
+        info = {"model_name": meta["model_name"], "model_kwargs": json.loads(meta.get("model_kwargs", "{}"))}
+        weights = load_file(str(path), device=str(map_location))
+    else:
+        info = torch.load(path, map_location=map_location, weights_only=False)
+        weights = info["model"]
+    model = models.build(info["model_name"], **info["model_kwargs"])
+    model.load_state_dict(weights)
+    model.eval()
+    info = {k: v for k, v in info.items() if k not in ("model", "optimizer", "rng")}
+    info["path"] = str(path)
+    info["n_params"] = sum(p.numel() for p in model.parameters())
+    return model, info
+
+
+def train(config: TrainConfig, *, resume: bool = False) -> Path:
+    """Train ``config`` (resuming from its run folder's last checkpoint if asked); return the run folder."""
+    config.validate()
+    if not config.data or not config.out:
+        raise TrainConfigError("data and out must be set")
+    trainer = Trainer(config, resume=resume)
+    try:
+        return trainer.fit()
+    finally:
+        if trainer.rt.distributed and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+def config_for_resume(run: str | Path, overrides: list[str] | None = None, **options: Any) -> TrainConfig:
+    """The saved configuration of ``run`` (which may have moved); options and overrides must agree with it."""
+    saved_path = Path(run) / "config.toml"
+    if not saved_path.exists():
+        raise FileNotFoundError(f"{saved_path}: not a run folder (no config.toml)")
+    saved = replace(load_train_config(saved_path), out=str(run))
+    given = {k: v for k, v in options.items() if v is not None and k != "out"}
+    asked = apply_settings(saved, given, "option")
+    if overrides:
+        asked = apply_settings(asked, dict(parse_override(o) for o in overrides), "override")
+    differ = [f.name for f in fields(TrainConfig) if getattr(asked, f.name) != getattr(saved, f.name)]
+    if differ:
+        raise TrainConfigError(
+            f"--resume: {', '.join(differ)} differ from {saved_path}; resume with the saved values"
+        )
+    return saved

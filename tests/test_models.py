@@ -1,0 +1,183 @@
+"""Registry-wide model tests (timm style): every registered model is built small and checked for shapes,
+gradients on every parameter, determinism, causality, state-dict round trips and bf16 autocast; the
+PredNet family is also checked against the paper's parameter counts and its error-mode outputs."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import models
+
+SIZE = (32, 32)
+STEPS = 6
+N_CONTEXT = 3
+PREDNETS = ("prednet", "prednet_taa", "prednet_saa")
+# Models whose parameter shapes depend on the grid size are built for the small test grid.
+SMALL = {name: {"input_size": SIZE} for name in PREDNETS}
+
+
+def build_small(name: str, seed: int = 0) -> torch.nn.Module:
+    torch.manual_seed(seed)
+    return models.build(name, **SMALL.get(name, {}))
+
+
+def sample_frames(seed: int = 1, steps: int = STEPS) -> torch.Tensor:
+    return torch.rand(1, steps, 2, *SIZE, generator=torch.Generator().manual_seed(seed))
+
+
+def predict(model: torch.nn.Module, frames: torch.Tensor, n_context: int = N_CONTEXT) -> torch.Tensor:
+    return model(frames, n_context)
+
+
+def test_paper_models_are_registered():
+    assert set(PREDNETS) <= set(models.names())
+    with pytest.raises(KeyError, match="unknown model"):
+        models.build("no_such_model")
+
+
+@pytest.mark.parametrize("name", models.names())
+def test_forward_backward_reaches_every_parameter(name):
+    model = build_small(name)
+    frames = sample_frames()
+    out = predict(model, frames)
+    assert out.shape == frames.shape
+    assert torch.isfinite(out).all()
+    # A loss that weighs every frame differently, so no gradient cancels by symmetry.
+    weights = torch.linspace(1.0, 2.0, STEPS).view(1, STEPS, 1, 1, 1)
+    ((out - frames) ** 2 * weights).mean().backward()
+    dead = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert not dead, f"parameters without gradient: {dead}"
+
+
+@pytest.mark.parametrize("name", models.names())
+def test_eval_mode_is_deterministic(name):
+    model = build_small(name).eval()
+    frames = sample_frames()
+    parameters = [(n, p.data_ptr()) for n, p in model.named_parameters()]
+    with torch.no_grad():
+        assert torch.equal(predict(model, frames), predict(model, frames))
+    assert [(n, p.data_ptr()) for n, p in model.named_parameters()] == parameters, "forward made parameters"
+
+
+@pytest.mark.parametrize("name", models.names())
+def test_frames_from_n_context_on_are_never_read(name):
+    model = build_small(name).eval()
+    frames = sample_frames()
+    changed = frames.clone()
+    changed[:, N_CONTEXT:] = torch.rand_like(changed[:, N_CONTEXT:])
+    with torch.no_grad():
+        assert torch.equal(predict(model, frames), predict(model, changed))
+
+
+@pytest.mark.parametrize("name", models.names())
+@pytest.mark.parametrize("k", [0, 2])
+def test_frame_k_only_affects_predictions_after_k(name, k):
+    model = build_small(name).eval()
+    frames = sample_frames()
+    changed = frames.clone()
+    changed[:, k] = torch.rand_like(changed[:, k])
+    with torch.no_grad():
+        a, b = predict(model, frames, STEPS), predict(model, changed, STEPS)
+    assert torch.equal(a[:, : k + 1], b[:, : k + 1])
+    assert not torch.equal(a[:, k + 1], b[:, k + 1]), "prediction k + 1 should see frame k"
+
+
+@pytest.mark.parametrize("name", models.names())
+def test_samples_in_a_batch_do_not_mix(name):
+    model = build_small(name).eval()
+    frames = torch.cat([sample_frames(seed=1), sample_frames(seed=2)])
+    with torch.no_grad():
+        together = predict(model, frames)
+        alone = torch.cat([predict(model, frames[:1]), predict(model, frames[1:])])
+    torch.testing.assert_close(together, alone, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("name", models.names())
+def test_state_dict_round_trip(name):
+    source, target = build_small(name, seed=0).eval(), build_small(name, seed=1).eval()
+    frames = sample_frames()
+    with torch.no_grad():
+        assert not torch.equal(predict(source, frames), predict(target, frames))
+        target.load_state_dict(source.state_dict())
+        assert torch.equal(predict(source, frames), predict(target, frames))
+
+
+@pytest.mark.parametrize("name", models.names())
+def test_bf16_autocast_on_cpu(name):
+    model = build_small(name)
+    frames = sample_frames()
+    with torch.no_grad():
+        reference = predict(model, frames)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        low = predict(model, frames)
+        loss = (low.float() - frames).abs().mean()
+    loss.backward()
+    assert low.shape == frames.shape
+    assert torch.isfinite(low).all()
+    assert (low.float() - reference).abs().max() < 0.1
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def _count(model: torch.nn.Module, skip_relative: bool = False) -> int:
+    return sum(p.numel() for n, p in model.named_parameters() if not (skip_relative and ".rel_" in n))
+
+
+def test_paper_parameter_counts():
+    """Counts at the paper's configuration (2×128×128): building only, no forward."""
+    assert _count(models.build("prednet")) == 6_912_766
+    assert _count(models.build("prednet_taa")) == 7_222_094
+    saa = models.build("prednet_saa")
+    assert _count(saa, skip_relative=True) == 6_705_118  # the reference's figure, without its random tables
+    assert _count(saa) == 6_711_118  # plus 4 gates × (2·(63×6) + 2·(31×12)) learned table entries
+
+
+def test_taa_hyperparameters_change_the_structure():
+    base = _count(models.build("prednet_taa"))
+    assert _count(models.build("prednet_taa", horizon=2, lags="recent")) == base - 4 * 2  # fewer w_τ
+    # One head fewer in each gate's q/k/v projection (3·48 outputs of 192 inputs + bias) and merge input.
+    assert _count(models.build("prednet_taa", heads=3)) == base - 4 * (3 * 48 * 193 + 48 * 48)
+    with pytest.raises(ValueError, match="attention_layers"):
+        models.build("prednet_taa", attention_layers=(4,))
+
+
+@pytest.mark.parametrize(
+    "name, overrides",
+    [
+        ("prednet_taa", {"attention_layers": (2, 3), "heads": 2, "horizon": 3, "lags": "recent"}),
+        ("prednet_taa", {"lags": (1, 2, 5, 6), "d_k": 0.125, "d_v": 0.5}),
+        ("prednet_saa", {"attention_layers": (1,), "heads": 2, "d_k": 0.5}),
+        ("prednet", {"stack_sizes": (2, 8, 16), "ahat_filter_sizes": (3, 3, 3), "r_filter_sizes": (3, 5, 3),
+                     "a_filter_sizes": (3, 3)}),
+    ],
+)
+def test_prednet_variants_run_with_overrides(name, overrides):
+    model = models.build(name, input_size=SIZE, **overrides)
+    out, errors = model(sample_frames(), N_CONTEXT, return_errors=True)
+    assert out.shape == (1, STEPS, 2, *SIZE)
+    assert errors.shape == (1, STEPS, model.n_layers)
+
+
+@pytest.mark.parametrize("name", PREDNETS)
+def test_prednet_errors_compare_against_frames_then_previous_prediction(name):
+    model = build_small(name).eval()
+    frames = sample_frames()
+    with torch.no_grad():
+        out, errors = model(frames, N_CONTEXT, return_errors=True)
+    assert torch.equal(out, predict(model, frames))
+    # E_0 = [ReLU(x − x̂), ReLU(x̂ − x)], so its mean over its 2C channels is half the mean |x − x̂|.
+    targets = torch.cat([frames[:, :N_CONTEXT], out[:, N_CONTEXT - 1 : -1]], dim=1)
+    expected = 0.5 * (targets - out).abs().mean(dim=(2, 3, 4))
+    torch.testing.assert_close(errors[..., 0], expected)
+    assert (errors >= 0).all() and (errors[..., 1:] > 0).any()
+    assert (out <= model.pixel_max).all() and (out >= 0).all()
+
+
+def test_prednet_rejects_bad_inputs():
+    model = build_small("prednet")
+    with pytest.raises(ValueError, match="n_context"):
+        model(sample_frames(), 0)
+    with pytest.raises(ValueError, match="expected frames"):
+        model(torch.rand(1, 3, 2, 64, 64), 2)
+    with pytest.raises(ValueError, match="divisible"):
+        models.build("prednet", input_size=(36, 36))
