@@ -55,17 +55,24 @@ def warp_and_age(src_o: np.ndarray, src_f: np.ndarray, cos_y: float, sin_y: floa
                  dst_f: np.ndarray) -> None:
     """dst(q) = factor · src(nearest cell of R·q + t): the previous grid seen from the new pose."""
     h, w = dst_o.shape
+    # a row's source cells first, in a loop without branches or gathers that vectorises (the two
+    # divisions dominate), then the gathers
+    si = np.empty(w, dtype=np.int64)
+    sj = np.empty(w, dtype=np.int64)
     for i in range(h):
         x = (i + 0.5 - h / 2.0) * resolution
         for j in range(w):
             y = (j + 0.5 - w / 2.0) * resolution
             px = cos_y * x - sin_y * y + tx
             py = sin_y * x + cos_y * y + ty
-            si = int(math.floor(px / resolution + h / 2.0))
-            sj = int(math.floor(py / resolution + w / 2.0))
-            if 0 <= si < h and 0 <= sj < w:
-                dst_o[i, j] = min(factor * src_o[si, sj], 1.0)
-                dst_f[i, j] = min(factor * src_f[si, sj], 1.0)
+            si[j] = int(math.floor(px / resolution + h / 2.0))
+            sj[j] = int(math.floor(py / resolution + w / 2.0))
+        for j in range(w):
+            a = si[j]
+            b = sj[j]
+            if 0 <= a < h and 0 <= b < w:
+                dst_o[i, j] = min(factor * src_o[a, b], 1.0)
+                dst_f[i, j] = min(factor * src_f[a, b], 1.0)
             else:
                 dst_o[i, j] = 0.0
                 dst_f[i, j] = 0.0

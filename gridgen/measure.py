@@ -13,7 +13,7 @@ import numba
 import numpy as np
 
 from gridgen.config import GridConfig
-from gridgen.ground import GroundRemover, mrf_bin_point, mrf_label_cells
+from gridgen.ground import GroundRemover, mrf_label_cells
 from gridgen.raycast import (
     FRAC_BITS,
     MAX_GRID_CELLS,
@@ -26,19 +26,127 @@ from gridgen.raycast import (
 )
 
 UNKNOWN, OCCUPIED, FREE, EGO = 0, 1, 2, 3
+# Returns per chunk of select_and_bin: its per-return scratch (13 bytes each) stays in L1/L2.
+SELECT_CHUNK = 4096
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _keep(x: float, y: float, z: float, gx: float, gy: float, max_z: float, max_xy: float,
-          box_x_min: float, box_x_max: float, box_half_width: float, min_range_sq: float,
-          reach_m: float) -> bool:
-    """Whether one return survives the crop, the ego box, the minimum range and the reach limit."""
-    ay = abs(y)
-    # one non-short-circuit test: separate branches mispredict on real sweeps
-    return ((z <= max_z) & (abs(x) <= max_xy) & (ay <= max_xy)
-            & ((x < box_x_min) | (x > box_x_max) | (ay > box_half_width))
-            & (np.float64(x) * x + np.float64(y) * y >= min_range_sq)
-            & (abs(gx) <= reach_m) & (abs(gy) <= reach_m))
+def _mark_strided(flat: np.ndarray, stride: int, max_z: float, max_xy: float, box_x_min: float,
+                  box_x_max: float, box_half_width: float, min_range: float, t: np.ndarray,
+                  resolution: float, cells: int, inv_cell: float, rings: int, keep: np.ndarray,
+                  u: np.ndarray, v: np.ndarray, cell: np.ndarray) -> None:
+    """The loop of ``mark_points`` over the flat sweep, rows ``stride`` floats apart."""
+    t00, t01, t02, t03 = t[0, 0], t[0, 1], t[0, 2], t[0, 3]
+    t10, t11, t12, t13 = t[1, 0], t[1, 1], t[1, 2], t[1, 3]
+    scale = ONE / resolution
+    offset = cells / 2.0 * ONE + 0.5
+    reach_m = MAX_REACH_CELLS * resolution
+    min_range_sq = min_range * min_range
+    side = 2 * rings + 1
+    for p in range(flat.shape[0] // stride):
+        x = flat[stride * p]
+        y = flat[stride * p + 1]
+        z = flat[stride * p + 2]
+        gx = t00 * x + t01 * y + t02 * z + t03
+        gy = t10 * x + t11 * y + t12 * z + t13
+        ay = abs(y)
+        # non-short-circuit tests and selects only, so that the loop vectorises
+        k = ((z <= max_z) & (abs(x) <= max_xy) & (ay <= max_xy)
+             & ((x < box_x_min) | (x > box_x_max) | (ay > box_half_width))
+             & (np.float64(x) * x + np.float64(y) * y >= min_range_sq)
+             & (abs(gx) <= reach_m) & (abs(gy) <= reach_m))
+        keep[p] = k
+        # dropped returns may be non-finite: convert 0 for them instead
+        u[p] = np.int32(math.floor(gx * scale + offset if k else 0.0))
+        v[p] = np.int32(math.floor(gy * scale + offset if k else 0.0))
+        a = np.int64(math.floor(x * inv_cell + 0.5 if k else 0.0)) + rings
+        b = np.int64(math.floor(y * inv_cell + 0.5 if k else 0.0)) + rings
+        inside = (a >= 0) & (a < side) & (b >= 0) & (b < side)
+        cell[p] = np.int32(a * side + b) if inside else np.int32(-1)
+
+
+@numba.njit(cache=True, nogil=True)
+def mark_points(points: np.ndarray, max_z: float, max_xy: float, box_x_min: float, box_x_max: float,
+                box_half_width: float, min_range: float, grid_from_sensor: np.ndarray, resolution: float,
+                cells: int, mrf_cell_m: float, rings: int, keep: np.ndarray, u: np.ndarray,
+                v: np.ndarray, cell: np.ndarray) -> None:
+    """Per return of a C-contiguous N×k sweep: kept?, fixed-point grid coordinates, ``mrf`` cell.
+
+    A return is kept when it survives the crop and the ego filter and lands at most
+    MAX_REACH_CELLS from the grid centre (a corrupt z under a tilted sensor, or a non-finite
+    one, does not), which keeps the ray arithmetic within int64 and every coordinate of a kept
+    return within int32. ``cell`` is the ``ground_mrf`` cell (−1 outside its grid). Branch-free,
+    with the row stride a constant for N×3 and N×4 sweeps, so LLVM vectorises it.
+    """
+    flat = points.reshape(-1)
+    t = grid_from_sensor
+    inv_cell = 1.0 / mrf_cell_m
+    if points.shape[1] == 4:
+        _mark_strided(flat, 4, max_z, max_xy, box_x_min, box_x_max, box_half_width, min_range, t,
+                      resolution, cells, inv_cell, rings, keep, u, v, cell)
+    elif points.shape[1] == 3:
+        _mark_strided(flat, 3, max_z, max_xy, box_x_min, box_x_max, box_half_width, min_range, t,
+                      resolution, cells, inv_cell, rings, keep, u, v, cell)
+    else:
+        _mark_strided(flat, points.shape[1], max_z, max_xy, box_x_min, box_x_max, box_half_width,
+                      min_range, t, resolution, cells, inv_cell, rings, keep, u, v, cell)
+
+
+@numba.njit(cache=True, nogil=True)
+def compact_points(points: np.ndarray, keep: np.ndarray, u: np.ndarray, v: np.ndarray, cell: np.ndarray,
+                   write_xyz: bool, bin_mrf: bool, out: np.ndarray, pu: np.ndarray, pv: np.ndarray,
+                   cell_of: np.ndarray, z_max: np.ndarray, z_min: np.ndarray) -> int:
+    """Gather the kept returns of ``mark_points``; returns their count n.
+
+    ``pu[:n]``, ``pv[:n]`` get their grid coordinates, ``out[:n]`` their sensor-frame xyz when
+    ``write_xyz``; with ``bin_mrf`` also ``cell_of[:n]``, and it widens the per-cell z ranges
+    (reset by the caller) exactly as the binning of ``ground_mrf`` does.
+    """
+    n = 0
+    for p in range(points.shape[0]):
+        if keep[p]:
+            z = points[p, 2]
+            if write_xyz:
+                out[n, 0] = points[p, 0]
+                out[n, 1] = points[p, 1]
+                out[n, 2] = z
+            pu[n] = u[p]
+            pv[n] = v[p]
+            if bin_mrf:
+                c = cell[p]
+                cell_of[n] = c
+                if c >= 0:
+                    # unconditional stores: a branch on the comparison mispredicts on real sweeps
+                    z_max[c] = max(z_max[c], z)
+                    z_min[c] = min(z_min[c], z)
+            n += 1
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
+def select_and_bin(points: np.ndarray, max_z: float, max_xy: float, box_x_min: float, box_x_max: float,
+                   box_half_width: float, min_range: float, grid_from_sensor: np.ndarray, resolution: float,
+                   cells: int, mrf_cell_m: float, rings: int, write_xyz: bool, bin_mrf: bool,
+                   keep: np.ndarray, u: np.ndarray, v: np.ndarray, cell: np.ndarray, out: np.ndarray,
+                   pu: np.ndarray, pv: np.ndarray, cell_of: np.ndarray, z_max: np.ndarray,
+                   z_min: np.ndarray) -> int:
+    """``mark_points`` then ``compact_points`` chunk by chunk, so the per-return scratch stays in cache.
+
+    ``keep``, ``u``, ``v``, ``cell`` need SELECT_CHUNK entries; returns the count n of kept returns.
+    """
+    if bin_mrf:
+        z_max[:] = -np.inf
+        z_min[:] = np.inf
+    n = 0
+    total = points.shape[0]
+    for start in range(0, total, SELECT_CHUNK):
+        stop = min(start + SELECT_CHUNK, total)
+        chunk = points[start:stop]
+        mark_points(chunk, max_z, max_xy, box_x_min, box_x_max, box_half_width, min_range, grid_from_sensor,
+                    resolution, cells, mrf_cell_m, rings, keep, u, v, cell)
+        n += compact_points(chunk, keep, u, v, cell, write_xyz, bin_mrf, out[n:], pu[n:], pv[n:],
+                            cell_of[n:], z_max, z_min)
+    return n
 
 
 @numba.njit(cache=True, nogil=True)
@@ -47,75 +155,20 @@ def select_points(points: np.ndarray, max_z: float, max_xy: float, box_x_min: fl
                   resolution: float, cells: int, out: np.ndarray, pu: np.ndarray, pv: np.ndarray) -> int:
     """Keep the returns that survive the crop and the ego filter; returns their count n.
 
-    ``out[:n]`` receives them in the sensor frame, ``pu[:n]``, ``pv[:n]`` their fixed-point grid
-    coordinates (see ``raycast``) after ``grid_from_sensor``; one pass over the sweep does both.
-    Returns landing more than MAX_REACH_CELLS from the grid centre (a corrupt z under a tilted
-    sensor, or a non-finite one) are dropped too, which keeps the ray arithmetic within int64.
+    ``points`` is a C-contiguous N×k float32 sweep; ``out[:n]`` receives the kept returns in the
+    sensor frame, ``pu[:n]``, ``pv[:n]`` their fixed-point grid coordinates (see ``raycast``) after
+    ``grid_from_sensor``: ``mark_points`` then ``compact_points``, on scratch it allocates
+    (``MeasurementBuilder`` keeps its own and goes through ``select_and_bin``).
     """
-    t = grid_from_sensor
-    t00, t01, t02, t03 = t[0, 0], t[0, 1], t[0, 2], t[0, 3]
-    t10, t11, t12, t13 = t[1, 0], t[1, 1], t[1, 2], t[1, 3]
-    scale = ONE / resolution
-    offset = cells / 2.0 * ONE + 0.5
-    reach_m = MAX_REACH_CELLS * resolution
-    min_range_sq = min_range * min_range
-    n = 0
-    for p in range(points.shape[0]):
-        x = points[p, 0]
-        y = points[p, 1]
-        z = points[p, 2]
-        gx = t00 * x + t01 * y + t02 * z + t03
-        gy = t10 * x + t11 * y + t12 * z + t13
-        if _keep(x, y, z, gx, gy, max_z, max_xy, box_x_min, box_x_max, box_half_width, min_range_sq,
-                 reach_m):
-            out[n, 0] = x
-            out[n, 1] = y
-            out[n, 2] = z
-            pu[n] = np.int64(math.floor(gx * scale + offset))
-            pv[n] = np.int64(math.floor(gy * scale + offset))
-            n += 1
-    return n
-
-
-@numba.njit(cache=True, nogil=True)
-def select_and_bin(points: np.ndarray, max_z: float, max_xy: float, box_x_min: float, box_x_max: float,
-                   box_half_width: float, min_range: float, grid_from_sensor: np.ndarray,
-                   resolution: float, cells: int, mrf_cell_m: float, rings: int, out: np.ndarray,
-                   pu: np.ndarray, pv: np.ndarray, cell_of: np.ndarray, z_max: np.ndarray,
-                   z_min: np.ndarray) -> int:
-    """``select_points`` and the ``mrf`` binning of ``ground_mrf`` in one pass over the sweep.
-
-    Besides ``out``, ``pu``, ``pv`` it fills ``cell_of[:n]`` and the per-cell z ranges exactly as
-    ``ground_mrf`` does, so ``mrf_label_cells`` can follow directly.
-    """
-    t = grid_from_sensor
-    t00, t01, t02, t03 = t[0, 0], t[0, 1], t[0, 2], t[0, 3]
-    t10, t11, t12, t13 = t[1, 0], t[1, 1], t[1, 2], t[1, 3]
-    scale = ONE / resolution
-    offset = cells / 2.0 * ONE + 0.5
-    reach_m = MAX_REACH_CELLS * resolution
-    min_range_sq = min_range * min_range
-    inv_cell = 1.0 / mrf_cell_m
-    side = 2 * rings + 1
-    z_max[:] = -np.inf
-    z_min[:] = np.inf
-    n = 0
-    for p in range(points.shape[0]):
-        x = points[p, 0]
-        y = points[p, 1]
-        z = points[p, 2]
-        gx = t00 * x + t01 * y + t02 * z + t03
-        gy = t10 * x + t11 * y + t12 * z + t13
-        if _keep(x, y, z, gx, gy, max_z, max_xy, box_x_min, box_x_max, box_half_width, min_range_sq,
-                 reach_m):
-            out[n, 0] = x
-            out[n, 1] = y
-            out[n, 2] = z
-            pu[n] = np.int64(math.floor(gx * scale + offset))
-            pv[n] = np.int64(math.floor(gy * scale + offset))
-            cell_of[n] = mrf_bin_point(x, y, z, inv_cell, rings, side, z_max, z_min)
-            n += 1
-    return n
+    count = points.shape[0]
+    keep = np.empty(count, dtype=np.bool_)
+    u = np.empty(count, dtype=np.int32)
+    v = np.empty(count, dtype=np.int32)
+    cell = np.empty(count, dtype=np.int32)
+    mark_points(points, max_z, max_xy, box_x_min, box_x_max, box_half_width, min_range, grid_from_sensor,
+                resolution, cells, 1.0, 0, keep, u, v, cell)
+    no_cells = np.empty(0, dtype=np.float32)
+    return compact_points(points, keep, u, v, cell, True, False, out, pu, pv, cell, no_cells, no_cells)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -213,6 +266,11 @@ class MeasurementBuilder:
         self.ego = np.zeros((size, size), dtype=np.bool_)
         self._fan = np.zeros((size, size, 4), dtype=np.int32)
         self._targets = boundary_targets(size, config.free_space.reference_rays)
+        # per input return of one chunk, before selection
+        self._keep = np.empty(SELECT_CHUNK, dtype=np.bool_)
+        self._u = np.empty(SELECT_CHUNK, dtype=np.int32)
+        self._v = np.empty(SELECT_CHUNK, dtype=np.int32)
+        self._cell = np.empty(SELECT_CHUNK, dtype=np.int32)
         self._capacity = 0
         self._reserve(150_000)
 
@@ -220,10 +278,12 @@ class MeasurementBuilder:
         if n <= self._capacity:
             return
         self._capacity = max(n, 2 * self._capacity)
+        # xyz[:n] (sensor frame) is filled only for the ground methods that read it (band, ransac)
         self.xyz = np.empty((self._capacity, 3), dtype=np.float32)
         self.is_ground = np.empty(self._capacity, dtype=np.bool_)
-        self.pu = np.empty(self._capacity, dtype=np.int64)
-        self.pv = np.empty(self._capacity, dtype=np.int64)
+        # int32 suffices for the fixed-point coordinates of kept returns (see mark_points)
+        self.pu = np.empty(self._capacity, dtype=np.int32)
+        self.pv = np.empty(self._capacity, dtype=np.int32)
         self.cell_of = np.empty(self._capacity, dtype=np.int32)
 
     def __call__(self, points: np.ndarray,
@@ -238,19 +298,19 @@ class MeasurementBuilder:
         res = cfg.grid.resolution_m
         size = cfg.grid.size
         g, e = cfg.ground, cfg.ego
-        if g.method == "mrf":
-            gr = self.ground
-            n = select_and_bin(points, g.max_z_m, g.max_xy_m, e.box_x_min_m, e.box_x_max_m,
-                               e.box_half_width_m, e.min_range_m, t, res, size, g.mrf_cell_m, gr.rings,
-                               self.xyz, self.pu, self.pv, self.cell_of, gr._z_max, gr._z_min)
+        gr = self.ground
+        mrf = g.method == "mrf"
+        n = select_and_bin(points, g.max_z_m, g.max_xy_m, e.box_x_min_m, e.box_x_max_m, e.box_half_width_m,
+                           e.min_range_m, t, res, size, g.mrf_cell_m, gr.rings if mrf else 0, not mrf, mrf,
+                           self._keep, self._u, self._v, self._cell, self.xyz, self.pu, self.pv, self.cell_of,
+                           gr._z_max, gr._z_min)
+        if mrf:
             mrf_label_cells(gr._z_max, gr._z_min, g.mrf_threshold_m, g.empty_ground_z_m, gr.rings,
                             gr._h_ground, gr._cell_ground)
             flag_and_rasterise(self.cell_of, gr._cell_ground, self.pu, self.pv, n, self.is_ground,
                                self.occupied)
         else:
-            n = select_points(points, g.max_z_m, g.max_xy_m, e.box_x_min_m, e.box_x_max_m,
-                              e.box_half_width_m, e.min_range_m, t, res, size, self.xyz, self.pu, self.pv)
-            self.ground.classify(self.xyz, n, self.is_ground)
+            gr.classify(self.xyz, n, self.is_ground)
             rasterise_obstacles(self.pu, self.pv, self.is_ground, n, self.occupied)
         self.n_selected = n
         su = np.int64(to_fixed(t[0, 3], res, size))

@@ -81,7 +81,8 @@ def free_space_ray(su: np.int64, sv: np.int64, pu: np.ndarray, pv: np.ndarray, n
     (H×W×4 int32 scratch) keeps, per cell, the (|dx|, |dy|) of the shallowest and the steepest
     ray walked through it. Two rays through a cell cover every row between them in every column
     before it, so any ray in between has its remaining cells free already; the result is the
-    plain forward traversal's, cell for cell. Returns the number of cells walked.
+    plain forward traversal's, cell for cell. Rays ending in the sensor's row or column only extend
+    that axis's run of free cells. Returns the number of cells walked (or added to a run).
     """
     h, w = free.shape
     ci = su >> FRAC_BITS
@@ -93,16 +94,44 @@ def free_space_ray(su: np.int64, sv: np.int64, pu: np.ndarray, pv: np.ndarray, n
     fan[:, :, 2] = 1
     fan[:, :, 3] = -1  # steepest so far: an impossible negative slope
     walked = 0
+    # An axis ray, ending inside the grid in the sensor's row (or column), stays in that row: its
+    # cells are the row's run from the sensor cell to its end cell, and axis cells have no fans.
+    # So only how far such runs reach matters; a ray reaching no farther has nothing left to do.
+    reach_j_up = cj - 1
+    reach_j_down = cj + 1
+    reach_i_up = ci - 1
+    reach_i_down = ci + 1
     for p in range(n):
         dx = pu[p] - su
         dy = pv[p] - sv
         adx = abs(dx)
         ady = abs(dy)
-        # fast exit: the end cell's fan already brackets this ray, so all of it is free already
         ei = pu[p] >> FRAC_BITS
         ej = pv[p] >> FRAC_BITS
-        if 0 <= ei < h and 0 <= ej < w and ei != ci and ej != cj and _in_fan(fan, ei, ej, adx, ady):
-            continue
+        if 0 <= ei < h and 0 <= ej < w:
+            if ei == ci:
+                if ej > reach_j_up:
+                    free[ci, reach_j_up + 1:ej + 1] = 1
+                    walked += ej - reach_j_up
+                    reach_j_up = ej
+                elif ej < min(reach_j_down, cj):
+                    free[ci, ej:reach_j_down] = 1
+                    walked += reach_j_down - ej
+                    reach_j_down = ej
+                continue
+            if ej == cj:
+                if ei > reach_i_up:
+                    free[reach_i_up + 1:ei + 1, cj] = 1
+                    walked += ei - reach_i_up
+                    reach_i_up = ei
+                elif ei < min(reach_i_down, ci):
+                    free[ei:reach_i_down, cj] = 1
+                    walked += reach_i_down - ei
+                    reach_i_down = ei
+                continue
+            # fast exit: the end cell's fan already brackets this ray, so all of it is free already
+            if _in_fan(fan, ei, ej, adx, ady):
+                continue
         stx = 1 if dx > 0 else -1
         sty = 1 if dy > 0 else -1
         nx = abs((pu[p] >> FRAC_BITS) - ci)

@@ -29,7 +29,7 @@ epoch's windows, so the effective batch is ``batch_size`` × world size; rank 0 
 
 Commands (the full paper protocol on a GPU; the quick preset on a CPU)::
 
-    gridgen convert ... --out shards/                       # KITTI raw drives → shards
+    gridgen convert kitti/ --output shards/                 # KITTI raw drives → shards
     train-models fit --data shards/ --model prednet_taa --out runs/taa
     train-models fit --data shards/ --model prednet_taa --out runs/taa --preset paper   # 200 epochs
     torchrun --nproc_per_node 4 -m pipelines.cli fit --data shards/ --model prednet_taa --out runs/taa
