@@ -95,28 +95,34 @@ def convert(
     _refuse_name_clashes(logs)
     options.output.mkdir(parents=True, exist_ok=True)
     manifest = read_manifest(options.output)
-    tasks = [LogTask(log.format, str(log.path), log.name) for log in logs]
-    results: dict[str, LogResult] = {}
-    pending: list[LogTask] = []
-    for task, log in zip(tasks, logs, strict=True):
-        if not options.force and is_up_to_date(log, options, manifest):
-            result = LogResult(task.name, task.path, "up-to-date", str(shard_path(options.output, task.name)))
-            result.sha256 = manifest.get(task.name, {}).get("sha256")
-            results[task.name] = result
-            _report(result, manifest, options.output, on_result)
-        else:
-            pending.append(task)
+    done: list[LogResult] = []
     for error in unreadable:
-        failed = LogResult(Path(error.path).name, error.path, "failed", error=str(error))
-        _report(failed, manifest, options.output, on_result)
-    frame_total = sum(len(log) for log in logs if log.name in {t.name for t in pending})
+        done.append(LogResult(Path(error.path).name, error.path, "failed", error=str(error)))
+    pending: list[LogTask] = []
+    frame_total = 0
+    for log in logs:
+        try:
+            if not options.force and is_up_to_date(log, options, manifest):
+                shard = str(shard_path(options.output, log.name))
+                sha = manifest.get(log.name, {}).get("sha256")
+                done.append(LogResult(log.name, str(log.path), "up-to-date", shard, sha256=sha))
+                continue
+            frame_total += len(log)  # some readers open the log here: a bad one fails alone
+        except ReaderError as exc:
+            done.append(LogResult(log.name, str(log.path), "failed", error=str(exc)))
+            continue
+        pending.append(LogTask(log.format, str(log.path), log.name))
+    for result in done:
+        _report(result, manifest, options.output, on_result)
+    results = {r.log: r for r in done}
     for result in _run(pending, options, frame_total, progress):
         results[result.log] = result
         _report(result, manifest, options.output, on_result)
-    failures = [LogResult(Path(e.path).name, e.path, "failed", error=str(e)) for e in unreadable]
     not_started = "not started: an earlier log failed and --on-error is stop"
-    return failures + [
-        results.get(t.name) or LogResult(t.name, t.path, "not-started", error=not_started) for t in tasks
+    finished = [r for r in done if r.log not in {log.name for log in logs}]
+    return finished + [
+        results.get(log.name) or LogResult(log.name, str(log.path), "not-started", error=not_started)
+        for log in logs
     ]
 
 
@@ -274,6 +280,7 @@ def convert_log(
         "source_identity": json.dumps(log.identity(), sort_keys=True),
         "config_digest": options.config.digest(),
         "store_measurements": options.store_measurements,
+        "source_options": json.dumps(asdict(options.source), sort_keys=True, default=str),
     }
     writer = ShardWriter(
         path,

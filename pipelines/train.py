@@ -44,8 +44,8 @@ of one 20-frame 128 × 128 window, plus a validation pass per epoch): not yet me
 estimate for PredNet under bf16 on one current data-centre GPU is 0.05–0.1 s per step, i.e. 1.5–3 h
 (TAA and SAA more, the 200-epoch paper preset twice as long); the 20-step recurrence at batch 1 is
 launch-bound, so ``compile = true`` is worth trying there. On CPUs use the quick preset:
-``--preset quick`` (2 stages × 2 epochs × 25 steps, PredNet stacks (2, 16, 32, 64) and quarter-width
-baselines, faster "t+1" warm-up, 4 validation windows) trains in a few minutes on 2 cores at
+``--preset quick`` (2 stages × 2 epochs × 25 steps, data loaded in-process, PredNet stacks
+(2, 16, 32, 64), quarter-width baselines, faster "t+1" warm-up, 4 validation windows) trains in minutes at
 128 × 128 with the loss going down; it is a smoke test of the whole loop, not a reproduction.
 """
 
@@ -70,6 +70,7 @@ import torch.nn as nn
 from torch.utils.data import DataLoader
 
 import models
+from gridgen.config import toml_value
 from pipelines.data import KITTI_TEST, KITTI_VAL, GridSequences, SplitSpec, _matches, collate_windows
 
 if sys.version_info >= (3, 11):
@@ -100,7 +101,7 @@ class TrainConfig:
     out: str = ""  # run folder
     window: int = 20  # frames per training window: n_context + targets
     n_context: int = 5  # frames given before the model extrapolates (0.5 s at 10 Hz)
-    split: str = "auto"  # auto (kitti when its drives are present, else ratios) | kitti | lists | ratios
+    split: str = "auto"  # auto (lists if given, else kitti if its drives are present, else ratios) | ...
     val_logs: list[str] = field(default_factory=list)  # split = "lists"
     test_logs: list[str] = field(default_factory=list)
     split_ratios: list[float] = field(default_factory=lambda: [0.9, 0.02, 0.08])  # train, val, test
@@ -177,9 +178,9 @@ class TrainConfig:
         for key, value in asdict(self).items():
             if isinstance(value, dict):
                 tables.append(f"[{key}]")
-                tables.extend(f"{k} = {_toml(v)}" for k, v in value.items())
+                tables.extend(f"{k} = {toml_value(v)}" for k, v in value.items())
             else:
-                lines.append(f"{key} = {_toml(value)}")
+                lines.append(f"{key} = {toml_value(value)}")
         return "\n".join(lines + [""] + tables) + "\n"
 
 
@@ -196,6 +197,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "t5_lr_late": 1e-4,
         "val_windows": 4,
         "log_every": 5,
+        "num_workers": 0,
     },
 }
 """Named starting points applied before the file and the overrides; "quick" also shrinks the model."""
@@ -215,18 +217,6 @@ d_k = d_v = 0.25 × channels and 4 heads); explicit ``model_kwargs`` win."""
 def _need(condition: bool, key: str, message: str) -> None:
     if not condition:
         raise TrainConfigError(f"{key} {message}")
-
-
-def _toml(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(_toml(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{" + ", ".join(f"{k} = {_toml(v)}" for k, v in value.items()) + "}"
-    return repr(value)
 
 
 def parse_override(text: str) -> tuple[str, Any]:
@@ -399,8 +389,12 @@ def set_rng_state(state: dict[str, Any]) -> None:
 
 
 def make_split(config: TrainConfig, log_names: list[str]) -> SplitSpec:
-    """The split the configuration asks for ("auto": the paper's KITTI split if its drives are present)."""
-    if config.split == "lists":
+    """The split the configuration asks for.
+
+    "auto": the explicit ``val_logs``/``test_logs`` when given, else the paper's KITTI split when its
+    drives are present, else seeded ratios.
+    """
+    if config.split == "lists" or (config.split == "auto" and (config.val_logs or config.test_logs)):
         return SplitSpec(val_logs=tuple(config.val_logs), test_logs=tuple(config.test_logs))
     kitti_present = any(_matches(n, KITTI_VAL + KITTI_TEST) for n in log_names)
     if config.split == "kitti" or (config.split == "auto" and kitti_present):

@@ -315,6 +315,9 @@ def test_split_modes(shards):
     lists = tr.make_split(TrainConfig(split="lists", val_logs=["a"], test_logs=["b"]), ["a", "b", "c"])
     assert lists.assign(["a", "b", "c"]) == {"train": ["c"], "val": ["a"], "test": ["b"]}
     assert tr.make_split(TrainConfig(split="ratios"), kitti).explicit is False
+    # explicit lists win over the KITTI names in "auto" (synthetic drives share the KITTI naming)
+    chosen = tr.make_split(TrainConfig(val_logs=["2011_09_26_drive_0001_sync"]), kitti)
+    assert chosen.assign(kitti)["val"] == ["2011_09_26_drive_0001_sync"]
 
 
 def test_bf16_autocast_and_compile_switches(shards, tmp_path, monkeypatch):
