@@ -28,7 +28,7 @@ from gridgen.synth.lidar import (
 from gridgen.synth.world import HALF_WIDTH, SIDEWALK_OFFSET, build_town
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-REAL_RAW = SHARED / "kitti_raw_2011_09_26_partial" / KITTI_DATE
+REAL_RAW = SHARED / "kitti_raw_2011_09_26_partial" / "2011_09_26"
 REAL_TRACKLETS = SHARED / "kitti_tracklets_2011_09_26_drive_0001" / "tracklet_labels.xml"
 N_FRAMES = 12
 SEED = 7

@@ -59,8 +59,9 @@ GRAVITY = 9.80665
 SENSOR_HEIGHT_M = 1.73
 FRAME_PERIOD_NS = 100_000_000
 ORIGIN_LAT_LON_ALT = (49.011, 8.4239, 112.0)  # Karlsruhe, where KITTI was recorded
-# A clock start like KITTI's first 2011_09_26 drives; drive k starts k * 10 min later (UTC is assumed).
-CLOCK_START = dt.datetime(2011, 9, 26, 13, 2, 25, tzinfo=dt.timezone.utc)
+# The synthetic clock starts on the synthetic date (``kitti_raw.KITTI_DATE``); drive k starts k * 10 min
+# later (UTC is assumed).
+CLOCK_START = dt.datetime(2000, 1, 1, 12, 0, 0, tzinfo=dt.timezone.utc)
 
 # KITTI 2011_09_26 calib_imu_to_velo.txt: x_velo = R x_imu + T
 IMU_TO_VELO_R = np.array(

@@ -23,7 +23,9 @@ import numpy as np
 
 from gridgen.synth.drive import IMU_TO_VELO_R, IMU_TO_VELO_T, SimFrame, progress_hook, simulate_drive
 
-KITTI_DATE = "2011_09_26"
+# The synthetic world's date folder: no real KITTI drive has it, so a synthetic drive never passes for
+# one of the paper's split drives (2011_09_26_drive_0005, ...). The calibration is the real 2011_09_26 one.
+KITTI_DATE = "2000_01_01"
 TRACKLET_RANGE_M = 60.0  # objects are labelled while within this horizontal distance of the sensor
 CAMERA_HALF_FOV_RAD = np.arctan2(1242.0 / 2.0, 721.5377)  # image_02: width 1242 px, focal 721.5 px
 KITTI_CLASSES = {
