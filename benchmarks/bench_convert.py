@@ -60,7 +60,7 @@ def main() -> None:
     )
     parser.add_argument("--frames", type=int, default=200, help="frames of the long drive")
     parser.add_argument("--drives", type=int, default=8, help="drives of the workers comparison")
-    parser.add_argument("--drive-frames", type=int, default=50, help="frames per drive in the comparison")
+    parser.add_argument("--drive-frames", type=int, default=100, help="frames per drive in the comparison")
     args = parser.parse_args()
     from gridgen.synth import synthesize_kitti
 

@@ -245,45 +245,39 @@ def boxes_by_frame(
     """Tracklets → one BOX_DTYPE table per frame (velodyne frame), speeds from consecutive world positions.
 
     A box's speed is the distance its centre moves in the world frame between its neighbouring frames
-    divided by their time difference, so ego motion does not count; ``moving`` follows :func:`is_moving`.
+    divided by their time difference (central differences, one-sided at the ends), so ego motion does
+    not count; where a pose or time is missing the speed is 0. ``moving`` follows :func:`is_moving`.
     """
-    rows: dict[int, list[tuple]] = {}
+    per_frame: dict[int, list[np.ndarray]] = {}
     for track in tracklets:
-        frames = list(track.frames)
-        centres = {}
-        for k, frame_no in enumerate(frames):
-            if frame_no in poses:
-                centres[frame_no] = poses[frame_no][:3, :3] @ track.poses[k, :3] + poses[frame_no][:3, 3]
-        for k, frame_no in enumerate(frames):
-            tx, ty, tz, _, _, rz = track.poses[k]
-            speed = _track_speed(frames, k, centres, times_ns)
-            category = track.category.lower().encode()
-            rows.setdefault(frame_no, []).append(
-                (
-                    track.track_id,
-                    category,
-                    tx,
-                    ty,
-                    tz + track.height / 2,
-                    track.length,
-                    track.width,
-                    track.height,
-                    rz,
-                    speed,
-                    is_moving(category, speed),
-                )
-            )
-    return {frame_no: np.array(entries, dtype=BOX_DTYPE) for frame_no, entries in rows.items()}
+        table = _track_boxes(track, poses, times_ns)
+        for frame_no, row in zip(track.frames, table, strict=True):
+            per_frame.setdefault(frame_no, []).append(row)
+    return {frame_no: np.array(rows, dtype=BOX_DTYPE) for frame_no, rows in per_frame.items()}
 
 
-def _track_speed(
-    frames: list[int], k: int, centres: dict[int, np.ndarray], times_ns: dict[int, int]
-) -> float:
-    """Central-difference speed (m/s) of a track at its k-th frame; 0 where it cannot be known."""
-    a, b = frames[max(k - 1, 0)], frames[min(k + 1, len(frames) - 1)]
-    if a == b or a not in centres or b not in centres or a not in times_ns or b not in times_ns:
-        return 0.0
-    dt = (times_ns[b] - times_ns[a]) * 1e-9
-    if dt <= 0:
-        return 0.0
-    return float(np.linalg.norm(centres[b][:2] - centres[a][:2]) / dt)
+def _track_boxes(track: Tracklet, poses: dict[int, np.ndarray], times_ns: dict[int, int]) -> np.ndarray:
+    """One track's boxes, one row per frame of the track."""
+    frames = np.asarray(track.frames)
+    n = len(frames)
+    known = np.array([f in poses and f in times_ns for f in frames])
+    centres = np.full((n, 3), np.nan)
+    stamps = np.full(n, np.nan)
+    for k in np.flatnonzero(known):
+        pose = poses[frames[k]]
+        centres[k] = pose[:3, :3] @ track.poses[k, :3] + pose[:3, 3]
+        stamps[k] = times_ns[frames[k]] * 1e-9
+    a = np.maximum(np.arange(n) - 1, 0)
+    b = np.minimum(np.arange(n) + 1, n - 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        speed = np.linalg.norm(centres[b, :2] - centres[a, :2], axis=1) / (stamps[b] - stamps[a])
+    speed = np.where(np.isfinite(speed) & (b != a), speed, 0.0)
+    table = np.zeros(n, dtype=BOX_DTYPE)
+    category = track.category.lower().encode()
+    table["track_id"], table["category"] = track.track_id, category
+    table["x"], table["y"] = track.poses[:, 0], track.poses[:, 1]
+    table["z"] = track.poses[:, 2] + track.height / 2
+    table["length"], table["width"], table["height"] = track.length, track.width, track.height
+    table["yaw"], table["speed_mps"] = track.poses[:, 5], speed
+    table["moving"] = [is_moving(category, v) for v in speed]
+    return table

@@ -10,6 +10,8 @@ import numpy as np
 
 from gridgen.errors import ReaderError
 
+POSE_FIELDS = ("tx", "ty", "tz", "rx", "ry", "rz")
+
 
 @dataclass(frozen=True)
 class Tracklet:
@@ -42,7 +44,7 @@ def read_tracklets(path: str | Path) -> list[Tracklet]:
     for track_id, item in enumerate(container.findall("item")):
         try:
             tracklets.append(_parse_item(track_id, item))
-        except (TypeError, ValueError, AttributeError) as exc:
+        except (TypeError, ValueError, AttributeError, KeyError) as exc:
             raise ReaderError(path, f"tracklet {track_id} is malformed: {exc}") from exc
     declared = container.findtext("count")
     if declared is not None and int(declared) != len(tracklets):
@@ -52,10 +54,10 @@ def read_tracklets(path: str | Path) -> list[Tracklet]:
 
 def _parse_item(track_id: int, item: ET.Element) -> Tracklet:
     poses_el = item.find("poses")
-    rows = [
-        [float(pose.findtext(k)) for k in ("tx", "ty", "tz", "rx", "ry", "rz")]
-        for pose in poses_el.findall("item")
-    ]
+    rows = []
+    for pose in poses_el.iterfind("item"):
+        fields = {child.tag: child.text for child in pose}
+        rows.append([float(fields[k]) for k in POSE_FIELDS])
     return Tracklet(
         track_id=track_id,
         category=item.findtext("objectType").strip(),
