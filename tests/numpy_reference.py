@@ -20,6 +20,7 @@ LCG_INC = 1442695040888963407
 
 # --- Dempster-Shafer ------------------------------------------------------------------------
 
+
 def combine(m_o, m_f, z_o, z_f):
     """Dempster's rule cell by cell: returns (m_O, m_F, K) as float64 arrays."""
     m_o, m_f, z_o, z_f = (np.asarray(a, dtype=np.float64) for a in (m_o, m_f, z_o, z_f))
@@ -37,8 +38,10 @@ def combine(m_o, m_f, z_o, z_f):
 def age(m_o, m_f, alpha, dt_s, period_s=0.1):
     """Both masses × α^(Δt/period), capped at 1 (the paper's min(α·m, 1))."""
     factor = alpha ** (dt_s / period_s)
-    return (np.minimum(factor * np.asarray(m_o, dtype=np.float64), 1.0),
-            np.minimum(factor * np.asarray(m_f, dtype=np.float64), 1.0))
+    return (
+        np.minimum(factor * np.asarray(m_o, dtype=np.float64), 1.0),
+        np.minimum(factor * np.asarray(m_f, dtype=np.float64), 1.0),
+    )
 
 
 def pignistic(m_o, m_f):
@@ -49,6 +52,7 @@ def pignistic(m_o, m_f):
 
 
 # --- point selection ------------------------------------------------------------------------
+
 
 def select_points(points, ground, ego):
     """Crop (z ≤ max_z, |x|, |y| ≤ max_xy), drop the ego box and returns closer than min range."""
@@ -62,6 +66,7 @@ def select_points(points, ground, ego):
 
 
 # --- ground removal -------------------------------------------------------------------------
+
 
 def ground_mrf(xyz, cell_m, threshold_m, empty_ground_z, rings):
     """Postica-style ring labelling on a (2·rings+1)² grid, visited ring by ring outwards."""
@@ -81,8 +86,12 @@ def ground_mrf(xyz, cell_m, threshold_m, empty_ground_z, rings):
     for r in range(1, rings + 1):
         ring = [(u, v) for u in range(-r, r + 1) for v in range(-r, r + 1) if max(abs(u), abs(v)) == r]
         for u, v in ring:
-            inner = [height[c + u + du, c + v + dv] for du in (-1, 0, 1) for dv in (-1, 0, 1)
-                     if max(abs(u + du), abs(v + dv)) == r - 1]
+            inner = [
+                height[c + u + du, c + v + dv]
+                for du in (-1, 0, 1)
+                for dv in (-1, 0, 1)
+                if max(abs(u + du), abs(v + dv)) == r - 1
+            ]
             h_hat = max(inner)
             hi, lo = z_max[c + u, c + v], z_min[c + u, c + v]
             if np.isfinite(hi) and hi - lo < threshold_m and hi - h_hat < threshold_m:
@@ -107,8 +116,7 @@ def ground_band(xyz, band_m, empty_ground_z, bins, bin_m=0.05, z_lo=-10.0):
     return z <= level + band_m, level
 
 
-def ground_ransac(xyz, iterations, threshold_m, seed, empty_ground_z, min_normal_z=0.9,
-                  score_points=4096):
+def ground_ransac(xyz, iterations, threshold_m, seed, empty_ground_z, min_normal_z=0.9, score_points=4096):
     """Best near-horizontal plane over LCG-drawn triples; ground = at most threshold above it."""
     p = np.asarray(xyz, dtype=np.float64)
     n = len(p)
@@ -138,8 +146,9 @@ def ground_ransac(xyz, iterations, threshold_m, seed, empty_ground_z, min_normal
             if c < min_normal_z:
                 continue
             d = -(a * p0[0] + b * p0[1] + c * p0[2])
-            count = int(np.sum(np.abs(a * scored[:, 0] + b * scored[:, 1] + c * scored[:, 2] + d)
-                               <= threshold_m))
+            count = int(
+                np.sum(np.abs(a * scored[:, 0] + b * scored[:, 1] + c * scored[:, 2] + d) <= threshold_m)
+            )
             if count > best:
                 best = count
                 plane = (a, b, c, d)
@@ -148,6 +157,7 @@ def ground_ransac(xyz, iterations, threshold_m, seed, empty_ground_z, min_normal
 
 
 # --- rasterisation and rays -----------------------------------------------------------------
+
 
 def within_reach(xyz, grid_from_sensor, resolution, reach_cells=1 << 14):
     """Returns landing at most ``reach_cells`` from the grid centre (finite ones only)."""
@@ -284,8 +294,9 @@ def measurement_grid(points, config, grid_from_sensor=None):
         bins = max(1, int(math.ceil((g.max_z_m + 10.0) / 0.05)))
         is_ground, _ = ground_band(xyz, g.band_height_m, g.empty_ground_z_m, bins)
     else:
-        is_ground, _, _ = ground_ransac(xyz, g.ransac_iterations, g.ransac_threshold_m, g.ransac_seed,
-                                        g.empty_ground_z_m)
+        is_ground, _, _ = ground_ransac(
+            xyz, g.ransac_iterations, g.ransac_threshold_m, g.ransac_seed, g.empty_ground_z_m
+        )
     pu, pv = project_points(xyz, t, res, size)
     occupied = rasterise_obstacles(pu, pv, is_ground, shape)
     su = math.floor(t[0, 3] * (ONE / res) + (size / 2.0 * ONE + 0.5))
@@ -299,6 +310,7 @@ def measurement_grid(points, config, grid_from_sensor=None):
 
 
 # --- ego motion -----------------------------------------------------------------------------
+
 
 def warp(m, rel_pose, resolution):
     """Nearest-cell resampling: new cell q takes the old value at rel_pose · q (zero outside)."""

@@ -23,8 +23,9 @@ soft_pair = st.tuples(st.floats(0.0, 0.9), st.floats(0.0, 0.9)).map(lambda d: _m
 
 
 def _one(mo, mf, zo, zf):
-    out_o, out_f, k = dst.combine(np.array([mo]), np.array([mf]), np.array([zo]), np.array([zf]),
-                                  return_conflict=True)
+    out_o, out_f, k = dst.combine(
+        np.array([mo]), np.array([mf]), np.array([zo]), np.array([zf]), return_conflict=True
+    )
     return float(out_o[0]), float(out_f[0]), float(k[0])
 
 
@@ -58,7 +59,7 @@ def test_aged_occupied_cell_seen_free():
 def test_aging_factor_follows_time_gap():
     assert dst.aging_factor(0.9, 0.1) == pytest.approx(0.9)
     assert dst.aging_factor(0.9, 0.2) == pytest.approx(0.81)
-    assert dst.aging_factor(0.9, 0.05) == pytest.approx(0.9 ** 0.5)
+    assert dst.aging_factor(0.9, 0.05) == pytest.approx(0.9**0.5)
     assert dst.aging_factor(0.9, 0.0) == 1.0
     with pytest.raises(ValueError, match="backwards"):
         dst.aging_factor(0.9, -0.1)

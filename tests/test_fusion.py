@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import numpy_reference as ref
@@ -12,21 +11,26 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_measure import synthetic_sweep
 
+from conftest import SHARED_DATA as DATA
 from gridgen.config import GridConfig
 from gridgen.frame import Frame
 from gridgen.fusion import EvidentialGrid, combine_observed, grid_geometry, shift_and_age, warp_and_age
 from gridgen.grid_builder import GridBuilder, GridStep
 from gridgen.measure import measurement_grid
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-KITTI_SWEEPS = DATA / "kitti_raw_2011_09_26_partial" / "2011_09_26" / "2011_09_26_drive_0000_sync" / \
-    "velodyne_points" / "data"
+KITTI_SWEEPS = (
+    DATA
+    / "kitti_raw_2011_09_26_partial"
+    / "2011_09_26"
+    / "2011_09_26_drive_0000_sync"
+    / "velodyne_points"
+    / "data"
+)
 SIZE = 128
 RES = 1.0 / 3.0
 
 
-def pose(x: float = 0.0, y: float = 0.0, yaw: float = 0.0, z: float = 1.73,
-         pitch: float = 0.0) -> np.ndarray:
+def pose(x: float = 0.0, y: float = 0.0, yaw: float = 0.0, z: float = 1.73, pitch: float = 0.0) -> np.ndarray:
     """Sensor-in-world pose Rz(yaw)·Ry(pitch) at (x, y, z)."""
     c, s = math.cos(yaw), math.sin(yaw)
     cp, sp = math.cos(pitch), math.sin(pitch)
@@ -185,7 +189,7 @@ def test_aging_uses_the_time_gap():
     np.testing.assert_allclose(m_o, 0.81 * first_o, atol=1e-6)
     np.testing.assert_allclose(m_f, 0.81 * first_f, atol=1e-6)
     m_o, _ = grid.update(*vacuous(), pose(), 250_000_000)
-    np.testing.assert_allclose(m_o, 0.81 * 0.9 ** 0.5 * first_o, atol=1e-6)
+    np.testing.assert_allclose(m_o, 0.81 * 0.9**0.5 * first_o, atol=1e-6)
     with pytest.raises(ValueError, match="backwards"):
         grid.update(*vacuous(), pose(), 100_000_000)
 
@@ -207,12 +211,18 @@ def test_update_rejects_wrong_shapes():
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 10_000), mode=st.sampled_from(["vehicle", "world"]),
-       alpha=st.floats(0.0, 1.0))
+@given(seed=st.integers(0, 10_000), mode=st.sampled_from(["vehicle", "world"]), alpha=st.floats(0.0, 1.0))
 def test_fused_masses_stay_valid(seed, mode, alpha):
     rng = np.random.default_rng(seed)
-    cfg = _config(**{"grid.frame_mode": mode, "grid.size": 32, "aging.alpha": alpha,
-                     "masses.occupied": float(rng.uniform(0, 1)), "masses.free": float(rng.uniform(0, 1))})
+    cfg = _config(
+        **{
+            "grid.frame_mode": mode,
+            "grid.size": 32,
+            "aging.alpha": alpha,
+            "masses.occupied": float(rng.uniform(0, 1)),
+            "masses.free": float(rng.uniform(0, 1)),
+        }
+    )
     grid = EvidentialGrid(cfg)
     t = 0
     for _ in range(4):
@@ -256,8 +266,10 @@ def test_grid_builder_equals_measure_then_update(mode):
 @pytest.mark.realdata
 def test_grid_builder_on_real_kitti_sweeps():
     builder = GridBuilder(GridConfig())
-    steps = [builder.step(Frame(t_ns=k * 100_000_000, points=pts, sensor_pose=np.eye(4)))
-             for k, pts in enumerate(_sweeps(5))]
+    steps = [
+        builder.step(Frame(t_ns=k * 100_000_000, points=pts, sensor_pose=np.eye(4)))
+        for k, pts in enumerate(_sweeps(5))
+    ]
     last = steps[-1]
     assert last.m_o.dtype == np.float32 and last.labels.dtype == np.uint8
     assert last.grid_pose.shape == (4, 4) and last.grid_pose.dtype == np.float64

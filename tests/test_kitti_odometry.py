@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from conftest import SHARED_DATA as DATA
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
 from gridgen.odometry import (
@@ -22,7 +23,6 @@ from gridgen.odometry import (
 from gridgen.sources import SourceOptions, find_logs
 from gridgen.sources.kitti_odometry import KittiOdometrySource, parse_pose_line, velodyne_poses
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 KITTI_ODOM = DATA / "kitti_odometry_00"
 TR = np.array(
     [

@@ -3,23 +3,29 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import numpy_reference as ref
 import pytest
 
+from conftest import SHARED_DATA as DATA
 from gridgen import ground, raycast
 from gridgen.config import GridConfig
 from gridgen.measure import EGO, FREE, OCCUPIED, UNKNOWN, MeasurementBuilder, measurement_grid, select_points
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-KITTI_SWEEPS = DATA / "kitti_raw_2011_09_26_partial" / "2011_09_26" / "2011_09_26_drive_0000_sync" / \
-    "velodyne_points" / "data"
+KITTI_SWEEPS = (
+    DATA
+    / "kitti_raw_2011_09_26_partial"
+    / "2011_09_26"
+    / "2011_09_26_drive_0000_sync"
+    / "velodyne_points"
+    / "data"
+)
 
 
-def synthetic_sweep(rng: np.random.Generator, n_ground: int = 3000, n_objects: int = 6,
-                    slope: float = 0.0) -> np.ndarray:
+def synthetic_sweep(
+    rng: np.random.Generator, n_ground: int = 3000, n_objects: int = 6, slope: float = 0.0
+) -> np.ndarray:
     """A sensor 1.73 m above a (possibly sloped) road with box-shaped obstacles standing on it."""
     r = rng.uniform(2.0, 30.0, n_ground)
     a = rng.uniform(-math.pi, math.pi, n_ground)
@@ -31,8 +37,14 @@ def synthetic_sweep(rng: np.random.Generator, n_ground: int = 3000, n_objects: i
         if abs(cx) < 4 and abs(cy) < 3:
             cx += 6.0
         k = 300
-        pts = np.stack([cx + rng.uniform(-1, 1, k), cy + rng.uniform(-0.8, 0.8, k),
-                        -1.73 + slope * cx + rng.uniform(0.0, 1.6, k)], axis=1)
+        pts = np.stack(
+            [
+                cx + rng.uniform(-1, 1, k),
+                cy + rng.uniform(-0.8, 0.8, k),
+                -1.73 + slope * cx + rng.uniform(0.0, 1.6, k),
+            ],
+            axis=1,
+        )
         parts.append(pts)
     pts = np.concatenate(parts).astype(np.float32)
     intensity = rng.random((len(pts), 1), dtype=np.float32)
@@ -74,9 +86,21 @@ def test_select_points_matches_reference():
     out = np.empty((5000, 3), dtype=np.float32)
     pu = np.empty(5000, dtype=np.int64)
     pv = np.empty(5000, dtype=np.int64)
-    n = select_points(pts, cfg.ground.max_z_m, cfg.ground.max_xy_m, cfg.ego.box_x_min_m,
-                      cfg.ego.box_x_max_m, cfg.ego.box_half_width_m, cfg.ego.min_range_m, t,
-                      cfg.grid.resolution_m, cfg.grid.size, out, pu, pv)
+    n = select_points(
+        pts,
+        cfg.ground.max_z_m,
+        cfg.ground.max_xy_m,
+        cfg.ego.box_x_min_m,
+        cfg.ego.box_x_max_m,
+        cfg.ego.box_half_width_m,
+        cfg.ego.min_range_m,
+        t,
+        cfg.grid.resolution_m,
+        cfg.grid.size,
+        out,
+        pu,
+        pv,
+    )
     want = ref.select_points(pts, cfg.ground, cfg.ego)
     np.testing.assert_array_equal(out[:n], want)
     want_u, want_v = ref.project_points(want, t, cfg.grid.resolution_m, cfg.grid.size)
@@ -90,8 +114,9 @@ def test_ground_mrf_matches_reference(seed):
     xyz = synthetic_sweep(rng, slope=0.02 * seed)[:, :3]
     g = GridConfig().ground
     got = ground.ground_mask(xyz, g)
-    want = ref.ground_mrf(xyz, g.mrf_cell_m, g.mrf_threshold_m, g.empty_ground_z_m,
-                          ground.mrf_rings(g.max_xy_m, g.mrf_cell_m))
+    want = ref.ground_mrf(
+        xyz, g.mrf_cell_m, g.mrf_threshold_m, g.empty_ground_z_m, ground.mrf_rings(g.max_xy_m, g.mrf_cell_m)
+    )
     np.testing.assert_array_equal(got, want)
     assert got[:3000].mean() > 0.3 and got[3000:].mean() < 0.5
 
@@ -102,8 +127,15 @@ def test_ground_mrf_empty_centre_uses_default_height():
     got = ground.ground_mask(xyz, g)
     np.testing.assert_array_equal(got, [True, False])
     np.testing.assert_array_equal(
-        got, ref.ground_mrf(xyz, g.mrf_cell_m, g.mrf_threshold_m, g.empty_ground_z_m,
-                            ground.mrf_rings(g.max_xy_m, g.mrf_cell_m)))
+        got,
+        ref.ground_mrf(
+            xyz,
+            g.mrf_cell_m,
+            g.mrf_threshold_m,
+            g.empty_ground_z_m,
+            ground.mrf_rings(g.max_xy_m, g.mrf_cell_m),
+        ),
+    )
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -126,8 +158,9 @@ def test_ground_ransac_matches_reference(seed):
     remover = ground.GroundRemover(g)
     got = np.zeros(len(xyz), dtype=bool)
     remover.classify(np.ascontiguousarray(xyz), len(xyz), got)
-    want, plane, _ = ref.ground_ransac(xyz, g.ransac_iterations, g.ransac_threshold_m, g.ransac_seed,
-                                       g.empty_ground_z_m)
+    want, plane, _ = ref.ground_ransac(
+        xyz, g.ransac_iterations, g.ransac_threshold_m, g.ransac_seed, g.empty_ground_z_m
+    )
     np.testing.assert_array_equal(got, want)
     np.testing.assert_allclose(remover.plane, plane, atol=1e-12)
     assert remover.plane[2] > 0.99 and got[:3000].mean() > 0.9
@@ -161,7 +194,7 @@ def _random_endpoints(rng, n, size, sensor):
     steps = rng.integers(-80, 80, k) * raycast.ONE
     pu[:k] = sensor[0] + steps
     pv[:k] = sensor[1] + steps * rng.choice([-1, 1], k)
-    pu[k:2 * k] = sensor[0]
+    pu[k : 2 * k] = sensor[0]
     return pu.astype(np.int64), pv.astype(np.int64)
 
 
@@ -319,8 +352,9 @@ def test_corrupt_returns_are_dropped_not_cast():
     cfg = _config(**{"ego.footprint": False})
     tilted = _world_transform(0.0, 0.0, 0.0, roll=0.05)
     good = np.array([[5.0, 1.0, 0.0]], dtype=np.float32)
-    bad = np.array([[5.0, 1.0, -1e9], [5.0, -1.0, -np.inf], [np.nan, 1.0, 0.0], [5.0, 2.0, np.nan]],
-                   dtype=np.float32)
+    bad = np.array(
+        [[5.0, 1.0, -1e9], [5.0, -1.0, -np.inf], [np.nan, 1.0, 0.0], [5.0, 2.0, np.nan]], dtype=np.float32
+    )
     want = measurement_grid(good, cfg, tilted)
     got = measurement_grid(np.concatenate([good, bad]), cfg, tilted)
     for a, b in zip(got, want, strict=True):

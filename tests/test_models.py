@@ -147,8 +147,15 @@ def test_taa_hyperparameters_change_the_structure():
         ("prednet_taa", {"attention_layers": (2, 3), "heads": 2, "horizon": 3, "lags": "recent"}),
         ("prednet_taa", {"lags": (1, 2, 5, 6), "d_k": 0.125, "d_v": 0.5}),
         ("prednet_saa", {"attention_layers": (1,), "heads": 2, "d_k": 0.5}),
-        ("prednet", {"stack_sizes": (2, 8, 16), "ahat_filter_sizes": (3, 3, 3), "r_filter_sizes": (3, 5, 3),
-                     "a_filter_sizes": (3, 3)}),
+        (
+            "prednet",
+            {
+                "stack_sizes": (2, 8, 16),
+                "ahat_filter_sizes": (3, 3, 3),
+                "r_filter_sizes": (3, 5, 3),
+                "a_filter_sizes": (3, 3),
+            },
+        ),
     ],
 )
 def test_prednet_variants_run_with_overrides(name, overrides):

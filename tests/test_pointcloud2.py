@@ -4,16 +4,15 @@ from __future__ import annotations
 
 import math
 import struct
-from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from conftest import SHARED_DATA as DATA
 from gridgen.sources.pointcloud2 import PointField, compact_finite, decode_message, decode_pointcloud2
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 CDR = DATA / "ros2_pointcloud2_cdr" / "pointcloud2.cdr"
 
 # datatype -> (struct code, size, lowest, highest)

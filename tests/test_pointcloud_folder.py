@@ -10,6 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from conftest import SHARED_DATA as DATA
 from gridgen.errors import FrameError, ReaderError
 from gridgen.sources import SourceOptions, find_logs
 from gridgen.sources.pointcloud_folder import (
@@ -22,7 +23,6 @@ from gridgen.sources.pointcloud_folder import (
     stem_time_ns,
 )
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 REAL_PCD = DATA / "ros2_pointcloud2_cdr" / "lidar.pcd"
 
 

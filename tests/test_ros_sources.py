@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import SHARED_DATA as DATA
 from gridgen.errors import FrameError, ReaderError
 from gridgen.sources import find_logs
 from gridgen.sources.base import SourceOptions
@@ -29,7 +29,6 @@ from gridgen.synth.mcap_writer import synthesize_mcap, write_mcap
 from gridgen.synth.ros_messages import XYZIRT_DTYPE
 from gridgen.synth.rosbag_writer import synthesize_rosbag1, write_rosbag1, write_rosbag2
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 ROSBAG2_REAL = DATA / "rosbag2_mcap_pointcloud2"
 
 # The md5 sums of the real ROS 1 definitions (rosmsg md5 sensor_msgs/PointCloud2 etc.).

@@ -9,6 +9,7 @@ from xml.etree.ElementTree import ElementTree
 import numpy as np
 import pytest
 
+from conftest import SHARED_DATA as SHARED
 from gridgen.synth import OXTS_FIELDS, simulate_drive, synthesize_kitti
 from gridgen.synth.drive import EARTH_RADIUS_M, SENSOR_HEIGHT_M, GeoAnchor, imu_to_velo, rotation_rpy
 from gridgen.synth.kitti_raw import KITTI_DATE, OXTS_DATAFORMAT, calib_files, kitti_timestamp, oxts_line
@@ -27,7 +28,6 @@ from gridgen.synth.lidar import (
 )
 from gridgen.synth.world import HALF_WIDTH, SIDEWALK_OFFSET, build_town
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 REAL_RAW = SHARED / "kitti_raw_2011_09_26_partial" / "2011_09_26"
 REAL_TRACKLETS = SHARED / "kitti_tracklets_2011_09_26_drive_0001" / "tracklet_labels.xml"
 N_FRAMES = 12
@@ -126,8 +126,14 @@ def _parse_tracklet(elem) -> DevkitTracklet:
 
 
 def _parse_pose(tr: DevkitTracklet, k: int, pose) -> None:
-    targets = {"tx": (tr.trans, 0), "ty": (tr.trans, 1), "tz": (tr.trans, 2),
-               "rx": (tr.rots, 0), "ry": (tr.rots, 1), "rz": (tr.rots, 2)}
+    targets = {
+        "tx": (tr.trans, 0),
+        "ty": (tr.trans, 1),
+        "tz": (tr.trans, 2),
+        "rx": (tr.rots, 0),
+        "ry": (tr.rots, 1),
+        "rz": (tr.rots, 2),
+    }
     for p in pose:
         if p.tag in targets:
             arr, col = targets[p.tag]
@@ -164,8 +170,11 @@ def sim_frames() -> list:
 
 
 def _digest(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -228,8 +237,21 @@ def test_trace_rays_matches_numpy_brute_force(trial):
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     cell = float(rng.choice([2.0, 4.0, 7.5]))
     grid = build_box_grid(boxes, -60.0, -60.0, cell, int(120 / cell) + 1, int(120 / cell) + 1)
-    t, hit, _ = trace_rays(origin, rotation, dirs, boxes, grid.x0, grid.y0, grid.cell, grid.nx, grid.ny,
-                           grid.start, grid.items, 50.0, 0.5)
+    t, hit, _ = trace_rays(
+        origin,
+        rotation,
+        dirs,
+        boxes,
+        grid.x0,
+        grid.y0,
+        grid.cell,
+        grid.nx,
+        grid.ny,
+        grid.start,
+        grid.items,
+        50.0,
+        0.5,
+    )
     t_ref, hit_ref = _ref_trace(origin, rotation, dirs, boxes, 50.0, 0.5)
     np.testing.assert_array_equal(hit, hit_ref)
     np.testing.assert_allclose(t, t_ref, rtol=1e-9, atol=1e-9)
@@ -250,7 +272,7 @@ def test_box_grid_lists_every_box_in_every_cell_it_touches():
         iy = np.floor((y - grid.y0) / grid.cell).astype(int)
         ok = (ix >= 0) & (iy >= 0) & (ix < grid.nx) & (iy < grid.ny)
         for c in np.unique(iy[ok] * grid.nx + ix[ok]):
-            assert b in grid.items[grid.start[c]:grid.start[c + 1]]
+            assert b in grid.items[grid.start[c] : grid.start[c + 1]]
 
 
 def _ref_ground_reflectance(x, y, p):
@@ -280,7 +302,7 @@ def test_counter_rng_is_uniform_and_normal():
     assert abs(np.corrcoef(z[:, 0], z[:, 1])[0, 1]) < 0.03
     z = z.ravel()
     assert u.min() >= 0.0 and u.max() < 1.0
-    assert abs(u.mean() - 0.5) < 0.01 and abs(u.std() - 12 ** -0.5) < 0.01
+    assert abs(u.mean() - 0.5) < 0.01 and abs(u.std() - 12**-0.5) < 0.01
     assert abs(z.mean()) < 0.03 and abs(z.std() - 1.0) < 0.03
 
 
@@ -291,10 +313,37 @@ def test_cast_sweep_adds_the_configured_noise_and_dropout():
     origin, rotation = np.array([0.0, 0.0, 1.73]), np.eye(3)
     dirs = LidarModel().directions()
     pattern = np.array([0.0, 0.0, 80.0, 7.0, 0.12, 0.55, 0.26])
-    t, hit, _ = trace_rays(origin, rotation, dirs, boxes, grid.x0, grid.y0, grid.cell, grid.nx, grid.ny,
-                           grid.start, grid.items, 120.0, 0.9)
-    args = (origin, rotation, dirs, boxes, grid.x0, grid.y0, grid.cell, grid.nx, grid.ny, grid.start,
-            grid.items, pattern, 120.0, 0.9)
+    t, hit, _ = trace_rays(
+        origin,
+        rotation,
+        dirs,
+        boxes,
+        grid.x0,
+        grid.y0,
+        grid.cell,
+        grid.nx,
+        grid.ny,
+        grid.start,
+        grid.items,
+        120.0,
+        0.9,
+    )
+    args = (
+        origin,
+        rotation,
+        dirs,
+        boxes,
+        grid.x0,
+        grid.y0,
+        grid.cell,
+        grid.nx,
+        grid.ny,
+        grid.start,
+        grid.items,
+        pattern,
+        120.0,
+        0.9,
+    )
     clean, clean_hit = cast_sweep(*args, 0.0, 0.0, 0.0, np.uint64(1))
     np.testing.assert_array_equal(clean_hit, hit[hit != HIT_NONE])
     np.testing.assert_allclose(np.linalg.norm(clean[:, :3], axis=1), t[hit != HIT_NONE], rtol=1e-5)
@@ -373,12 +422,23 @@ def test_layout_is_exactly_kitti_raw(drive_dir):
     base = drive_dir.parent
     assert drive_dir.name == f"{KITTI_DATE}_drive_0001_sync" and base.name == KITTI_DATE
     assert sorted(p.name for p in base.iterdir()) == sorted(
-        ["calib_cam_to_cam.txt", "calib_imu_to_velo.txt", "calib_velo_to_cam.txt",
-         f"{KITTI_DATE}_drive_0001_sync", f"{KITTI_DATE}_drive_0002_sync"])
+        [
+            "calib_cam_to_cam.txt",
+            "calib_imu_to_velo.txt",
+            "calib_velo_to_cam.txt",
+            f"{KITTI_DATE}_drive_0001_sync",
+            f"{KITTI_DATE}_drive_0002_sync",
+        ]
+    )
     names = [f"{k:010d}" for k in range(N_FRAMES)]
-    expected = {"tracklet_labels.xml", "oxts/dataformat.txt", "oxts/timestamps.txt",
-                "velodyne_points/timestamps.txt", "velodyne_points/timestamps_start.txt",
-                "velodyne_points/timestamps_end.txt"}
+    expected = {
+        "tracklet_labels.xml",
+        "oxts/dataformat.txt",
+        "oxts/timestamps.txt",
+        "velodyne_points/timestamps.txt",
+        "velodyne_points/timestamps_start.txt",
+        "velodyne_points/timestamps_end.txt",
+    }
     expected |= {f"velodyne_points/data/{n}.bin" for n in names} | {f"oxts/data/{n}.txt" for n in names}
     got = {str(p.relative_to(drive_dir)) for p in drive_dir.rglob("*") if p.is_file()}
     assert got == expected
@@ -470,8 +530,7 @@ def test_tracklets_parse_with_the_devkit_logic_like_the_real_file(drive_dir, sim
     found = [(t, k - t.first_frame) for t in ours if t.first_frame <= k < t.first_frame + t.n_frames]
     assert len(found) == len(near)
     for box in near:
-        matches = [(t, i) for t, i in found
-                   if np.allclose(t.trans[i, :2], [box["x"], box["y"]], atol=1e-4)]
+        matches = [(t, i) for t, i in found if np.allclose(t.trans[i, :2], [box["x"], box["y"]], atol=1e-4)]
         assert len(matches) == 1
         t, i = matches[0]
         np.testing.assert_allclose(t.trans[i, 2], box["z"] - box["height"] / 2, atol=1e-4)
@@ -492,8 +551,9 @@ def test_devkit_parser_rejects_broken_files(drive_dir, tmp_path):
     broken.write_text(text[:first_pose] + text[end:])  # one pose fewer than its count says
     with pytest.raises(ValueError, match="count"):
         parse_tracklets(broken)
-    broken.write_text(text.replace("<amt_border_kf>", "<amt_border_x>", 1).replace(
-        "</amt_border_kf>", "</amt_border_x>", 1))
+    broken.write_text(
+        text.replace("<amt_border_kf>", "<amt_border_x>", 1).replace("</amt_border_kf>", "</amt_border_x>", 1)
+    )
     with pytest.raises(ValueError, match="unexpected tag"):
         parse_tracklets(broken)
 
@@ -508,15 +568,18 @@ def test_tracklet_xml_layout_matches_the_real_file(drive_dir):
         head = lines[:16]
         second_pose = lines.index("\t\t\t<item>")
         first_pose = lines[16:second_pose]
-        strip = [ln.split(">")[0] + ">" if "</" in ln and not ln.strip().startswith("</") else ln
-                 for ln in head + first_pose + lines[-5:]]
+        strip = [
+            ln.split(">")[0] + ">" if "</" in ln and not ln.strip().startswith("</") else ln
+            for ln in head + first_pose + lines[-5:]
+        ]
         return strip
 
     ours = (drive_dir / "tracklet_labels.xml").read_text()
     real = REAL_TRACKLETS.read_text()
     assert skeleton(ours) == skeleton(real)
     assert ours.endswith("</tracklets>\n</boost_serialization>\n\n") and real.endswith(
-        "</tracklets>\n</boost_serialization>\n\n")
+        "</tracklets>\n</boost_serialization>\n\n"
+    )
 
 
 def test_calibration_files_are_the_real_ones():
@@ -568,8 +631,11 @@ def test_moving_objects_move_and_are_seen(sim_frames):
             c, s = np.cos(box["yaw"]), np.sin(box["yaw"])
             rel = pts - [box["x"], box["y"], box["z"]]
             lx, ly = c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]
-            inside = ((np.abs(lx) <= box["length"] / 2 + 0.1) & (np.abs(ly) <= box["width"] / 2 + 0.1)
-                      & (np.abs(rel[:, 2]) <= box["height"] / 2 + 0.1))
+            inside = (
+                (np.abs(lx) <= box["length"] / 2 + 0.1)
+                & (np.abs(ly) <= box["width"] / 2 + 0.1)
+                & (np.abs(rel[:, 2]) <= box["height"] / 2 + 0.1)
+            )
             assert inside.sum() >= 0.95 * n_hits
             if n_hits >= 10:
                 seen.add(int(box["track_id"]))

@@ -15,6 +15,7 @@ import waymo_fixtures as wf
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from conftest import SHARED_DATA as DATA
 from gridgen.errors import FrameError, ReaderError
 from gridgen.sources import SourceOptions, find_logs
 from gridgen.sources.waymo_v1 import (
@@ -37,7 +38,6 @@ from gridgen.sources.waymo_v2 import (
     read_vehicle_poses,
 )
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 REAL_POSE_DIR = DATA / "waymo" / "v2" / "vehicle_pose"
 REAL_V1 = DATA / "waymo" / "v1" / "val.tfrecord"
 

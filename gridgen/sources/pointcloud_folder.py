@@ -131,14 +131,19 @@ def _columns_to_points(columns: dict[str, np.ndarray], path: Path, index: int) -
 
 def read_pcd(path: Path, index: int = 0) -> np.ndarray:
     """The finite points of a PCD file as (N, 3|4) float32 (x, y, z[, intensity]); FrameError if bad."""
+    return _read_cloud(path, index, parse_pcd, "PCD")
+
+
+def _read_cloud(path: Path, index: int, parse, kind: str) -> np.ndarray:
+    """Read a file, parse it into named columns with ``parse`` and keep the finite points."""
     try:
         raw = Path(path).read_bytes()
     except OSError as exc:
         raise FrameError(path, f"cannot read: {exc.strerror or exc}", frame=index) from None
     try:
-        columns = parse_pcd(raw)
+        columns = parse(raw)
     except ValueError as exc:
-        raise FrameError(path, f"bad PCD: {exc}", frame=index) from None
+        raise FrameError(path, f"bad {kind}: {exc}", frame=index) from None
     return _columns_to_points(columns, path, index)
 
 
@@ -254,15 +259,7 @@ def _pcd_compressed(
 
 def read_ply(path: Path, index: int = 0) -> np.ndarray:
     """The finite vertices of a PLY file as (N, 3|4) float32 (x, y, z[, intensity]); FrameError if bad."""
-    try:
-        raw = Path(path).read_bytes()
-    except OSError as exc:
-        raise FrameError(path, f"cannot read: {exc.strerror or exc}", frame=index) from None
-    try:
-        columns = parse_ply(raw)
-    except ValueError as exc:
-        raise FrameError(path, f"bad PLY: {exc}", frame=index) from None
-    return _columns_to_points(columns, path, index)
+    return _read_cloud(path, index, parse_ply, "PLY")
 
 
 def parse_ply(raw: bytes) -> dict[str, np.ndarray]:
