@@ -19,6 +19,10 @@ x_t (both channels, no constraint on m_O + m_F), as in the reference and Lotter 
 Â and A convolutions start with zero biases, as in Lotter et al.'s Keras code (PyTorch's default
 uniform bias often leaves the 2-channel Â_0 negative everywhere, so no layer-0 parameter would learn).
 
+With ``channels_last`` (the default) the plain layers of ≥ 32×32 cells keep their convolution weights
+and run their maps in ``torch.channels_last`` memory format, which oneDNN convolves faster on CPU; the
+parameters' names, shapes and values are the same, results agree up to float rounding.
+
 Paper configuration (input 2×128×128, stacks 2/48/96/192, 3×3 filters): ``prednet`` 6,912,766
 parameters; ``prednet_taa`` 7,222,094; ``prednet_saa`` 6,705,118 without and 6,711,118 with its 6,000
 relative-table parameters (the reference's figure leaves them out because it never learned them).
@@ -39,8 +43,20 @@ from models._registry import register_model
 from models.attention import SAAConvLSTMCell, TAAConvLSTMCell
 from models.layers import ConvLSTMCell
 
+CHANNELS_LAST_MIN_CELLS = 32 * 32  # plain layers at least this large run channels-last (faster on CPU)
+
 CellFactory = Callable[[int, int, int, tuple[int, int]], nn.Module]
 """(in_channels, hidden_channels, kernel_size, (H, W)) → a cell with ``zero_state`` and ``forward``."""
+
+
+def _layer_format(channels_last: bool, cell: nn.Module, cells: int) -> torch.memory_format:
+    """channels_last for plain ConvLSTM layers of at least ``CHANNELS_LAST_MIN_CELLS`` cells.
+
+    oneDNN's 3×3 convolutions on CPU run faster on NHWC maps there; at 16×16 they do not, and the
+    attention cells reshape their conv outputs by channel, so those stay NCHW.
+    """
+    big = isinstance(cell, ConvLSTMCell) and cells >= CHANNELS_LAST_MIN_CELLS
+    return torch.channels_last if channels_last and big else torch.contiguous_format
 
 
 def _plain_cell(in_channels: int, hidden: int, kernel: int, size: tuple[int, int]) -> nn.Module:
@@ -48,7 +64,10 @@ def _plain_cell(in_channels: int, hidden: int, kernel: int, size: tuple[int, int
 
 
 class PredNet(nn.Module):
-    """Stacked predictive-coding network; ``cells`` swaps in other recurrent cells at chosen layers."""
+    """Stacked predictive-coding network; ``cells`` swaps in other recurrent cells at chosen layers.
+
+    ``channels_last=False`` keeps every map and weight in the default NCHW layout (see the module notes).
+    """
 
     def __init__(
         self,
@@ -61,6 +80,7 @@ class PredNet(nn.Module):
         input_size: tuple[int, int] = (128, 128),
         pixel_max: float = 1.0,
         cells: Mapping[int, CellFactory] | None = None,
+        channels_last: bool = True,
     ) -> None:
         super().__init__()
         a_sizes = tuple(stack_sizes)
@@ -97,6 +117,15 @@ class PredNet(nn.Module):
             # small Â_0 pre-activations often start negative everywhere, so ReLU kills the whole output
             # and every layer-0 parameter gets no gradient.
             nn.init.zeros_(conv.bias)
+        self.formats = [
+            _layer_format(channels_last, cell, (height >> layer) * (width >> layer))
+            for layer, cell in enumerate(self.cells)
+        ]
+        for layer, layout in enumerate(self.formats):
+            if layout is torch.channels_last:
+                convs = [self.cells[layer].gates, self.ahat_convs[layer], *self.a_convs[layer : layer + 1]]
+                for conv in convs:
+                    conv.weight.data = conv.weight.data.contiguous(memory_format=layout)
 
     @property
     def n_layers(self) -> int:
@@ -121,10 +150,18 @@ class PredNet(nn.Module):
         if not 1 <= n_context <= steps:
             raise ValueError(f"n_context must be in 1 … T = {steps}, got {n_context}")
         sizes = [(height >> layer, width >> layer) for layer in range(self.n_layers)]
+        layouts = self.formats
         states = [
             cell.zero_state(b, *size, like=frames) for cell, size in zip(self.cells, sizes, strict=True)
         ]
-        errors = [frames.new_zeros(b, 2 * a, *size) for a, size in zip(self.stack_sizes, sizes, strict=True)]
+        states = [
+            s if f is torch.contiguous_format else type(s)(*(t.contiguous(memory_format=f) for t in s))
+            for s, f in zip(states, layouts, strict=True)
+        ]
+        errors = [
+            frames.new_zeros(b, 2 * a, *size).contiguous(memory_format=f)
+            for a, size, f in zip(self.stack_sizes, sizes, layouts, strict=True)
+        ]
         predictions: list[Tensor] = []
         mean_errors: list[Tensor] = []
         for t in range(steps):
@@ -132,9 +169,10 @@ class PredNet(nn.Module):
                 x = errors[layer]
                 if layer < self.n_layers - 1:
                     up = F.interpolate(states[layer + 1].h, scale_factor=2.0, mode="nearest")
+                    up = up.contiguous(memory_format=layouts[layer])
                     x = torch.cat([x, up], dim=1)
                 states[layer] = self.cells[layer](x, states[layer])
-            target = frames[:, t] if t < n_context else predictions[-1]
+            target = frames[:, t].contiguous(memory_format=layouts[0]) if t < n_context else predictions[-1]
             for layer in range(self.n_layers):
                 ahat = F.relu(self.ahat_convs[layer](states[layer].h))
                 if layer == 0:
@@ -145,9 +183,10 @@ class PredNet(nn.Module):
                 errors[layer] = F.relu(torch.cat([target - ahat, ahat - target], dim=1))
                 if layer < self.n_layers - 1:
                     target = F.max_pool2d(F.relu(self.a_convs[layer](errors[layer])), 2)
+                    target = target.contiguous(memory_format=layouts[layer + 1])
             if return_errors:
                 mean_errors.append(torch.stack([e.mean(dim=(1, 2, 3)) for e in errors], dim=1))
-        out = torch.stack(predictions, dim=1)
+        out = torch.stack(predictions, dim=1).contiguous()
         if return_errors:
             return out, torch.stack(mean_errors, dim=1)
         return out
