@@ -107,8 +107,8 @@ def read_metrics(path: str | Path) -> tuple[dict, dict]:
 def model_style(name: str, index: int) -> tuple[str, str | None]:
     """(colour, marker) for a model: the paper's for its models, a fixed cycle otherwise."""
     key = name.lower().replace("-", "").replace("_", "")
-    for prefix, style in _PAPER_STYLE.items():
-        if key.startswith(prefix):
+    for part, style in _PAPER_STYLE.items():  # attention variants first: "prednet_taa" is a TAA model
+        if part in key:
             return style
     return _CYCLE[index % len(_CYCLE)]
 

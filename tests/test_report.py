@@ -143,3 +143,13 @@ def test_number_formats() -> None:
     assert R.format_sci(float("nan")) == "–"
     assert R.format_is(7.0) == "7.00"
     assert R.format_params(6_705_118) == "6.7"
+
+
+def test_registry_names_get_the_papers_styles():
+    from pipelines.report import model_style
+
+    styles = {
+        name: model_style(name, 0) for name in ("prednet", "prednet_taa", "prednet_saa", "predrnnpp", "cdna")
+    }
+    assert len(set(styles.values())) == 5
+    assert styles["prednet_taa"] == model_style("TAAConvLSTM", 3)
