@@ -29,8 +29,9 @@ from gridgen.synth.lidar import LidarModel, build_box_grid, trace_rays  # noqa: 
 from gridgen.synth.world import build_town  # noqa: E402
 
 
-def _numpy_trace(origin: np.ndarray, rotation: np.ndarray, dirs: np.ndarray, boxes: np.ndarray,
-                 max_range: float) -> np.ndarray:
+def _numpy_trace(
+    origin: np.ndarray, rotation: np.ndarray, dirs: np.ndarray, boxes: np.ndarray, max_range: float
+) -> np.ndarray:
     """Brute force: every ray against the ground and every box, vectorised over boxes."""
     out = np.full(len(dirs), max_range)
     c, s = boxes[:, 6], boxes[:, 7]
@@ -79,7 +80,7 @@ def main() -> None:
     grid = build_box_grid(boxes, lo, lo, 4.0, cells, cells)
     dirs = LidarModel().directions()
     origin, rotation = ego.velo_pose[:3, 3].copy(), ego.velo_pose[:3, :3].copy()
-    g = (grid.x0, grid.y0, grid.cell, grid.nx, grid.ny, grid.start, grid.items)
+    g = grid.args()
     trace_rays(origin, rotation, dirs, boxes, *g, 120.0, 0.9)
     reps = 5
     start = time.perf_counter()

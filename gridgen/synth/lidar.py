@@ -92,6 +92,10 @@ class BoxGrid:
     start: np.ndarray  # (nx * ny + 1,) int32
     items: np.ndarray  # (k,) int32
 
+    def args(self) -> tuple:
+        """The grid as the kernels take it: (x0, y0, cell, nx, ny, start, items)."""
+        return (self.x0, self.y0, self.cell, self.nx, self.ny, self.start, self.items)
+
 
 def build_box_grid(boxes: np.ndarray, x0: float, y0: float, cell: float, nx: int, ny: int) -> BoxGrid:
     """Index every box into the grid cells its rotated footprint touches."""
@@ -391,13 +395,7 @@ class Lidar:
             np.ascontiguousarray(sensor_pose[:3, :3], dtype=np.float64),
             self.dirs,
             np.ascontiguousarray(boxes, dtype=np.float64).reshape(-1, N_BOX_COLUMNS),
-            grid.x0,
-            grid.y0,
-            grid.cell,
-            grid.nx,
-            grid.ny,
-            grid.start,
-            grid.items,
+            *grid.args(),
             pattern.as_array(),
             m.max_range_m,
             m.min_range_m,
