@@ -229,7 +229,7 @@ def convert(
     try:
         source = SourceOptions(
             poses=poses.value,
-            nominal_rate_hz=nominal_rate or 10.0,
+            nominal_rate_hz=10.0 if nominal_rate is None else nominal_rate,
             allow_nominal_time=nominal_rate is not None,
             pointcloud_topic=topic,
             odometry_topic=odometry_topic,

@@ -222,10 +222,7 @@ def _merge(config: GridConfig, data: dict[str, Any]) -> GridConfig:
                 raise ConfigError(f"unknown field {section_name}.{key} (known: {', '.join(known)})")
             typed[key] = _coerce(f"{section_name}.{key}", value, type(getattr(section, key)))
         updates[section_name] = replace(section, **typed)
-    try:
-        return replace(config, **updates)
-    except ConfigError:
-        raise
+    return replace(config, **updates)
 
 
 def _coerce(name: str, value: Any, expected: type) -> Any:

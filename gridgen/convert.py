@@ -104,8 +104,17 @@ def convert(
         try:
             if not options.force and is_up_to_date(log, options, manifest):
                 shard = str(shard_path(options.output, log.name))
-                sha = manifest.get(log.name, {}).get("sha256")
-                done.append(LogResult(log.name, str(log.path), "up-to-date", shard, sha256=sha))
+                entry = manifest.get(log.name, {})
+                done.append(
+                    LogResult(
+                        log.name,
+                        str(log.path),
+                        "up-to-date",
+                        shard,
+                        frames=int(entry.get("frames", 0)),
+                        sha256=entry.get("sha256"),
+                    )
+                )
                 continue
             frame_total += len(log)  # some readers open the log here: a bad one fails alone
         except ReaderError as exc:
@@ -229,9 +238,14 @@ def _run_ray(tasks: list[LogTask], options: ConvertOptions) -> Iterator[LogResul
             done, _ = ray.wait(list(refs), num_returns=1)
             task = refs.pop(done[0])
             try:
-                yield ray.get(done[0])
+                result = ray.get(done[0])
             except Exception as exc:  # a task or node died
-                yield LogResult(task.name, task.path, "failed", error=f"ray task failed: {exc!r}")
+                result = LogResult(task.name, task.path, "failed", error=f"ray task failed: {exc!r}")
+            yield result
+            if result.status == "failed" and options.on_error == "stop":
+                for ref in refs:
+                    ray.cancel(ref)
+                return
     finally:
         if started_here:
             ray.shutdown()

@@ -29,14 +29,21 @@ def combine_cell(mo_p: float, mf_p: float, mo_z: float, mf_z: float) -> tuple[fl
 
 
 @numba.njit(cache=True, nogil=True)
-def combine_into(m_o: np.ndarray, m_f: np.ndarray, z_o: np.ndarray, z_f: np.ndarray,
-                 conflict: np.ndarray, want_conflict: bool) -> None:
+def combine_into(
+    m_o: np.ndarray,
+    m_f: np.ndarray,
+    z_o: np.ndarray,
+    z_f: np.ndarray,
+    conflict: np.ndarray,
+    want_conflict: bool,
+) -> None:
     """Fuse measurement masses (z_o, z_f) into the state (m_o, m_f) in place; K into ``conflict``."""
     h, w = m_o.shape
     for i in range(h):
         for j in range(w):
-            mo, mf, k = combine_cell(np.float64(m_o[i, j]), np.float64(m_f[i, j]),
-                                     np.float64(z_o[i, j]), np.float64(z_f[i, j]))
+            mo, mf, k = combine_cell(
+                np.float64(m_o[i, j]), np.float64(m_f[i, j]), np.float64(z_o[i, j]), np.float64(z_f[i, j])
+            )
             m_o[i, j] = mo
             m_f[i, j] = mf
             if want_conflict:
@@ -53,8 +60,9 @@ def age_into(m_o: np.ndarray, m_f: np.ndarray, factor: float) -> None:
             m_f[i, j] = min(factor * m_f[i, j], 1.0)
 
 
-def combine(m_o: np.ndarray, m_f: np.ndarray, z_o: np.ndarray, z_f: np.ndarray,
-            return_conflict: bool = False):
+def combine(
+    m_o: np.ndarray, m_f: np.ndarray, z_o: np.ndarray, z_f: np.ndarray, return_conflict: bool = False
+):
     """Dempster combination of two mass grids, normalised by 1 − K; returns (m_O, m_F[, K]) as new arrays."""
     out_o = np.array(m_o, dtype=np.float32, copy=True)
     out_f = np.array(m_f, dtype=np.float32, copy=True)

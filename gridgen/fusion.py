@@ -26,8 +26,10 @@ def sensor_heading(sensor_pose: np.ndarray) -> float:
 
 def snapped_centre(sensor_pose: np.ndarray, resolution_m: float) -> tuple[int, int]:
     """World-mode grid centre: the sensor's x, y rounded to whole cells (integer cell units)."""
-    return (int(math.floor(sensor_pose[0, 3] / resolution_m + 0.5)),
-            int(math.floor(sensor_pose[1, 3] / resolution_m + 0.5)))
+    return (
+        int(math.floor(sensor_pose[0, 3] / resolution_m + 0.5)),
+        int(math.floor(sensor_pose[1, 3] / resolution_m + 0.5)),
+    )
 
 
 def grid_geometry(sensor_pose: np.ndarray, config: GridConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -50,9 +52,18 @@ def grid_geometry(sensor_pose: np.ndarray, config: GridConfig) -> tuple[np.ndarr
 
 
 @numba.njit(cache=True, nogil=True)
-def warp_and_age(src_o: np.ndarray, src_f: np.ndarray, cos_y: float, sin_y: float, tx: float,
-                 ty: float, resolution: float, factor: float, dst_o: np.ndarray,
-                 dst_f: np.ndarray) -> None:
+def warp_and_age(
+    src_o: np.ndarray,
+    src_f: np.ndarray,
+    cos_y: float,
+    sin_y: float,
+    tx: float,
+    ty: float,
+    resolution: float,
+    factor: float,
+    dst_o: np.ndarray,
+    dst_f: np.ndarray,
+) -> None:
     """dst(q) = factor · src(nearest cell of R·q + t): the previous grid seen from the new pose."""
     h, w = dst_o.shape
     # a row's source cells first, in a loop without branches or gathers that vectorises (the two
@@ -79,8 +90,15 @@ def warp_and_age(src_o: np.ndarray, src_f: np.ndarray, cos_y: float, sin_y: floa
 
 
 @numba.njit(cache=True, nogil=True)
-def shift_and_age(src_o: np.ndarray, src_f: np.ndarray, di: int, dj: int, factor: float,
-                  dst_o: np.ndarray, dst_f: np.ndarray) -> None:
+def shift_and_age(
+    src_o: np.ndarray,
+    src_f: np.ndarray,
+    di: int,
+    dj: int,
+    factor: float,
+    dst_o: np.ndarray,
+    dst_f: np.ndarray,
+) -> None:
     """dst[i, j] = factor · src[i + di, j + dj]: a whole-cell move of the grid centre by (di, dj)."""
     h, w = dst_o.shape
     for i in range(h):
@@ -96,8 +114,9 @@ def shift_and_age(src_o: np.ndarray, src_f: np.ndarray, di: int, dj: int, factor
 
 
 @numba.njit(cache=True, nogil=True)
-def combine_observed(m_o: np.ndarray, m_f: np.ndarray, labels: np.ndarray, z_o: np.ndarray,
-                     z_f: np.ndarray) -> None:
+def combine_observed(
+    m_o: np.ndarray, m_f: np.ndarray, labels: np.ndarray, z_o: np.ndarray, z_f: np.ndarray
+) -> None:
     """Dempster-combine the measurement into the state where it says anything (label ≠ unknown).
 
     An unknown cell carries the vacuous mass, the identity of the rule, so it is skipped.
@@ -107,8 +126,9 @@ def combine_observed(m_o: np.ndarray, m_f: np.ndarray, labels: np.ndarray, z_o: 
         for j in range(w):
             if labels[i, j] == 0:
                 continue
-            mo, mf, _ = combine_cell(np.float64(m_o[i, j]), np.float64(m_f[i, j]),
-                                     np.float64(z_o[i, j]), np.float64(z_f[i, j]))
+            mo, mf, _ = combine_cell(
+                np.float64(m_o[i, j]), np.float64(m_f[i, j]), np.float64(z_o[i, j]), np.float64(z_f[i, j])
+            )
             m_o[i, j] = mo
             m_f[i, j] = mf
 
@@ -135,8 +155,14 @@ class EvidentialGrid:
         self.grid_pose = None
         self._centre = None
 
-    def update(self, labels: np.ndarray, m_o_meas: np.ndarray, m_f_meas: np.ndarray,
-               sensor_pose: np.ndarray, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
+    def update(
+        self,
+        labels: np.ndarray,
+        m_o_meas: np.ndarray,
+        m_f_meas: np.ndarray,
+        sensor_pose: np.ndarray,
+        t_ns: int,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Age, move and combine one measurement; returns the posterior (m_O, m_F).
 
         The arrays are the grid's own buffers, valid until the next update: copy them to keep.
@@ -150,9 +176,13 @@ class EvidentialGrid:
             aging = self.config.aging
             factor = aging_factor(aging.alpha, (t_ns - self.t_ns) * 1e-9, aging.period_s)
             self._carry(grid_pose, sensor_pose, factor)
-        combine_observed(self.m_o, self.m_f, np.ascontiguousarray(labels, dtype=np.uint8),
-                         np.ascontiguousarray(m_o_meas, dtype=np.float32),
-                         np.ascontiguousarray(m_f_meas, dtype=np.float32))
+        combine_observed(
+            self.m_o,
+            self.m_f,
+            np.ascontiguousarray(labels, dtype=np.uint8),
+            np.ascontiguousarray(m_o_meas, dtype=np.float32),
+            np.ascontiguousarray(m_f_meas, dtype=np.float32),
+        )
         self.t_ns = int(t_ns)
         self.grid_pose = grid_pose
         if self.config.grid.frame_mode == "world":
@@ -163,11 +193,28 @@ class EvidentialGrid:
         res = self.config.grid.resolution_m
         if self.config.grid.frame_mode == "world":
             cx, cy = snapped_centre(np.asarray(sensor_pose), res)
-            shift_and_age(self.m_o, self.m_f, cx - self._centre[0], cy - self._centre[1], factor,
-                          self._scratch_o, self._scratch_f)
+            shift_and_age(
+                self.m_o,
+                self.m_f,
+                cx - self._centre[0],
+                cy - self._centre[1],
+                factor,
+                self._scratch_o,
+                self._scratch_f,
+            )
         else:
             rel = np.linalg.inv(self.grid_pose) @ grid_pose
-            warp_and_age(self.m_o, self.m_f, rel[0, 0], rel[1, 0], rel[0, 3], rel[1, 3], res, factor,
-                         self._scratch_o, self._scratch_f)
+            warp_and_age(
+                self.m_o,
+                self.m_f,
+                rel[0, 0],
+                rel[1, 0],
+                rel[0, 3],
+                rel[1, 3],
+                res,
+                factor,
+                self._scratch_o,
+                self._scratch_f,
+            )
         self.m_o, self._scratch_o = self._scratch_o, self.m_o
         self.m_f, self._scratch_f = self._scratch_f, self.m_f

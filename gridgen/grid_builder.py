@@ -40,5 +40,6 @@ class GridBuilder:
         grid_pose, grid_from_sensor = grid_geometry(frame.sensor_pose, self.config)
         labels, z_o, z_f = self.measure(frame.points, grid_from_sensor)
         m_o, m_f = self.grid.update(labels, z_o, z_f, frame.sensor_pose, frame.t_ns)
-        return GridStep(t_ns=int(frame.t_ns), m_o=m_o.copy(), m_f=m_f.copy(), labels=labels.copy(),
-                        grid_pose=grid_pose)
+        return GridStep(
+            t_ns=int(frame.t_ns), m_o=m_o.copy(), m_f=m_f.copy(), labels=labels.copy(), grid_pose=grid_pose
+        )

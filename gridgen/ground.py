@@ -34,9 +34,20 @@ def mrf_rings(max_xy_m: float, cell_m: float) -> int:
 
 
 @numba.njit(cache=True, nogil=True)
-def ground_mrf(xyz: np.ndarray, n: int, cell_m: float, threshold_m: float, empty_ground_z: float,
-               rings: int, is_ground: np.ndarray, cell_of: np.ndarray, z_max: np.ndarray,
-               z_min: np.ndarray, h_ground: np.ndarray, cell_ground: np.ndarray) -> None:
+def ground_mrf(
+    xyz: np.ndarray,
+    n: int,
+    cell_m: float,
+    threshold_m: float,
+    empty_ground_z: float,
+    rings: int,
+    is_ground: np.ndarray,
+    cell_of: np.ndarray,
+    z_max: np.ndarray,
+    z_min: np.ndarray,
+    h_ground: np.ndarray,
+    cell_ground: np.ndarray,
+) -> None:
     """Ring labelling: a cell is ground iff its z spread and its rise over the inner ring are < s.
 
     ``xyz[:n]`` are points in the sensor frame; the scratch grids have (2·rings + 1)² cells.
@@ -54,8 +65,9 @@ def ground_mrf(xyz: np.ndarray, n: int, cell_m: float, threshold_m: float, empty
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def mrf_bin_point(x: float, y: float, z: float, inv_cell: float, rings: int, side: int,
-                  z_max: np.ndarray, z_min: np.ndarray) -> int:
+def mrf_bin_point(
+    x: float, y: float, z: float, inv_cell: float, rings: int, side: int, z_max: np.ndarray, z_min: np.ndarray
+) -> int:
     """The ``mrf`` cell of one point (−1 outside the grid), widening that cell's z range."""
     a = int(math.floor(x * inv_cell + 0.5)) + rings
     b = int(math.floor(y * inv_cell + 0.5)) + rings
@@ -69,8 +81,15 @@ def mrf_bin_point(x: float, y: float, z: float, inv_cell: float, rings: int, sid
 
 
 @numba.njit(cache=True, nogil=True)
-def mrf_label_cells(z_max: np.ndarray, z_min: np.ndarray, threshold_m: float, empty_ground_z: float,
-                    rings: int, h_ground: np.ndarray, cell_ground: np.ndarray) -> None:
+def mrf_label_cells(
+    z_max: np.ndarray,
+    z_min: np.ndarray,
+    threshold_m: float,
+    empty_ground_z: float,
+    rings: int,
+    h_ground: np.ndarray,
+    cell_ground: np.ndarray,
+) -> None:
     """The ring sweep of ``ground_mrf`` on binned z ranges: ground flag and ground height per cell."""
     side = 2 * rings + 1
     centre = rings * side + rings
@@ -92,8 +111,11 @@ def mrf_label_cells(z_max: np.ndarray, z_min: np.ndarray, threshold_m: float, em
             row = (rings - r) * side if edge == 0 else (rings + r) * side
             inner = lo * side if edge == 0 else hi * side
             for b in range(rings - r, rings + r + 1):
-                h_hat = max(h_ground[inner + max(b - 1, lo)], h_ground[inner + min(max(b, lo), hi)],
-                            h_ground[inner + min(b + 1, hi)])
+                h_hat = max(
+                    h_ground[inner + max(b - 1, lo)],
+                    h_ground[inner + min(max(b, lo), hi)],
+                    h_ground[inner + min(b + 1, hi)],
+                )
                 c = row + b
                 hz = np.float64(z_max[c])
                 if hz > -np.inf and hz - np.float64(z_min[c]) < threshold_m and hz - h_hat < threshold_m:
@@ -106,8 +128,11 @@ def mrf_label_cells(z_max: np.ndarray, z_min: np.ndarray, threshold_m: float, em
             col = rings - r if edge == 0 else rings + r
             nb = lo if edge == 0 else hi
             for a in range(rings - r + 1, rings + r):
-                h_hat = max(h_ground[max(a - 1, lo) * side + nb], h_ground[min(max(a, lo), hi) * side + nb],
-                            h_ground[min(a + 1, hi) * side + nb])
+                h_hat = max(
+                    h_ground[max(a - 1, lo) * side + nb],
+                    h_ground[min(max(a, lo), hi) * side + nb],
+                    h_ground[min(a + 1, hi) * side + nb],
+                )
                 c = a * side + col
                 hz = np.float64(z_max[c])
                 if hz > -np.inf and hz - np.float64(z_min[c]) < threshold_m and hz - h_hat < threshold_m:
@@ -118,8 +143,9 @@ def mrf_label_cells(z_max: np.ndarray, z_min: np.ndarray, threshold_m: float, em
 
 
 @numba.njit(cache=True, nogil=True)
-def ground_band(xyz: np.ndarray, n: int, band_m: float, empty_ground_z: float,
-                counts: np.ndarray, is_ground: np.ndarray) -> float:
+def ground_band(
+    xyz: np.ndarray, n: int, band_m: float, empty_ground_z: float, counts: np.ndarray, is_ground: np.ndarray
+) -> float:
     """Ground = returns at most ``band_m`` above the modal z level; returns that level."""
     bins = counts.shape[0]
     counts[:] = 0
@@ -151,8 +177,16 @@ def _lcg(state: np.uint64) -> np.uint64:
 
 
 @numba.njit(cache=True, nogil=True)
-def ground_ransac(xyz: np.ndarray, n: int, iterations: int, threshold_m: float, seed: int,
-                  empty_ground_z: float, is_ground: np.ndarray, plane: np.ndarray) -> int:
+def ground_ransac(
+    xyz: np.ndarray,
+    n: int,
+    iterations: int,
+    threshold_m: float,
+    seed: int,
+    empty_ground_z: float,
+    is_ground: np.ndarray,
+    plane: np.ndarray,
+) -> int:
     """Fit a near-horizontal plane (fixed-seed LCG sampling); ground = at most threshold above it.
 
     ``plane`` receives (a, b, c, d) with a·x + b·y + c·z + d = 0, c > 0, unit normal. Returns the
@@ -230,14 +264,33 @@ class GroundRemover:
         if g.method == "mrf":
             if self._cell_of.shape[0] < n:
                 self._cell_of = np.empty(max(n, 2 * self._cell_of.shape[0]), dtype=np.int32)
-            ground_mrf(xyz, n, g.mrf_cell_m, g.mrf_threshold_m, g.empty_ground_z_m, self.rings,
-                       is_ground, self._cell_of, self._z_max, self._z_min, self._h_ground,
-                       self._cell_ground)
+            ground_mrf(
+                xyz,
+                n,
+                g.mrf_cell_m,
+                g.mrf_threshold_m,
+                g.empty_ground_z_m,
+                self.rings,
+                is_ground,
+                self._cell_of,
+                self._z_max,
+                self._z_min,
+                self._h_ground,
+                self._cell_ground,
+            )
         elif g.method == "band":
             ground_band(xyz, n, g.band_height_m, g.empty_ground_z_m, self._counts, is_ground)
         elif g.method == "ransac":
-            ground_ransac(xyz, n, g.ransac_iterations, g.ransac_threshold_m, g.ransac_seed,
-                          g.empty_ground_z_m, is_ground, self.plane)
+            ground_ransac(
+                xyz,
+                n,
+                g.ransac_iterations,
+                g.ransac_threshold_m,
+                g.ransac_seed,
+                g.empty_ground_z_m,
+                is_ground,
+                self.plane,
+            )
         else:  # pragma: no cover - GroundSection.validate rejects it
             raise ValueError(f"unknown ground method {g.method!r}")
 

@@ -10,8 +10,9 @@ import numpy as np
 
 from gridgen.config import GridConfig
 from gridgen.convert import MANIFEST, file_sha256
+from gridgen.dst import pignistic
 from gridgen.errors import GridgenError, ShardError
-from gridgen.shards import REQUIRED_ATTRS, SHARD_BOX_DTYPE, Shard
+from gridgen.shards import REQUIRED_ATTRS, SHARD_BOX_DTYPE, Shard, dequantize_masses
 
 # Cells are counted by their pignistic probability with the thresholds the Image Similarity metric uses.
 OCCUPIED_P = 0.85
@@ -20,8 +21,8 @@ FREE_P = 0.20
 
 def pignistic_u8(masses: np.ndarray) -> np.ndarray:
     """Pignistic probability P(O) = m_O + ½·m_Θ from uint8 (…, 2, H, W) masses."""
-    m = masses.astype(np.float32) / 255.0
-    return 0.5 * m[..., 0, :, :] + 0.5 * (1.0 - m[..., 1, :, :])
+    m = dequantize_masses(masses)
+    return pignistic(m[..., 0, :, :], m[..., 1, :, :])
 
 
 def summarize(path: str | Path, block: int = 64) -> dict:
@@ -105,7 +106,7 @@ def verify(path: str | Path, block: int = 64) -> Verification:
     report = Verification(str(path))
     try:
         shard = Shard(path)
-    except (ShardError, OSError, KeyError) as exc:
+    except (ShardError, OSError) as exc:
         report.problems.append(f"cannot open as a shard: {exc}")
         return report
     with shard:

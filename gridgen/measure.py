@@ -31,10 +31,25 @@ SELECT_CHUNK = 4096
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _mark_strided(flat: np.ndarray, stride: int, max_z: float, max_xy: float, box_x_min: float,
-                  box_x_max: float, box_half_width: float, min_range: float, t: np.ndarray,
-                  resolution: float, cells: int, inv_cell: float, rings: int, keep: np.ndarray,
-                  u: np.ndarray, v: np.ndarray, cell: np.ndarray) -> None:
+def _mark_strided(
+    flat: np.ndarray,
+    stride: int,
+    max_z: float,
+    max_xy: float,
+    box_x_min: float,
+    box_x_max: float,
+    box_half_width: float,
+    min_range: float,
+    t: np.ndarray,
+    resolution: float,
+    cells: int,
+    inv_cell: float,
+    rings: int,
+    keep: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    cell: np.ndarray,
+) -> None:
     """The loop of ``mark_points`` over the flat sweep, rows ``stride`` floats apart."""
     t00, t01, t02, t03 = t[0, 0], t[0, 1], t[0, 2], t[0, 3]
     t10, t11, t12, t13 = t[1, 0], t[1, 1], t[1, 2], t[1, 3]
@@ -51,10 +66,15 @@ def _mark_strided(flat: np.ndarray, stride: int, max_z: float, max_xy: float, bo
         gy = t10 * x + t11 * y + t12 * z + t13
         ay = abs(y)
         # non-short-circuit tests and selects only, so that the loop vectorises
-        k = ((z <= max_z) & (abs(x) <= max_xy) & (ay <= max_xy)
-             & ((x < box_x_min) | (x > box_x_max) | (ay > box_half_width))
-             & (np.float64(x) * x + np.float64(y) * y >= min_range_sq)
-             & (abs(gx) <= reach_m) & (abs(gy) <= reach_m))
+        k = (
+            (z <= max_z)
+            & (abs(x) <= max_xy)
+            & (ay <= max_xy)
+            & ((x < box_x_min) | (x > box_x_max) | (ay > box_half_width))
+            & (np.float64(x) * x + np.float64(y) * y >= min_range_sq)
+            & (abs(gx) <= reach_m)
+            & (abs(gy) <= reach_m)
+        )
         keep[p] = k
         # dropped returns may be non-finite: convert 0 for them instead
         u[p] = np.int32(math.floor(gx * scale + offset if k else 0.0))
@@ -66,10 +86,24 @@ def _mark_strided(flat: np.ndarray, stride: int, max_z: float, max_xy: float, bo
 
 
 @numba.njit(cache=True, nogil=True)
-def mark_points(points: np.ndarray, max_z: float, max_xy: float, box_x_min: float, box_x_max: float,
-                box_half_width: float, min_range: float, grid_from_sensor: np.ndarray, resolution: float,
-                cells: int, mrf_cell_m: float, rings: int, keep: np.ndarray, u: np.ndarray,
-                v: np.ndarray, cell: np.ndarray) -> None:
+def mark_points(
+    points: np.ndarray,
+    max_z: float,
+    max_xy: float,
+    box_x_min: float,
+    box_x_max: float,
+    box_half_width: float,
+    min_range: float,
+    grid_from_sensor: np.ndarray,
+    resolution: float,
+    cells: int,
+    mrf_cell_m: float,
+    rings: int,
+    keep: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    cell: np.ndarray,
+) -> None:
     """Per return of a C-contiguous N×k sweep: kept?, fixed-point grid coordinates, ``mrf`` cell.
 
     A return is kept when it survives the crop and the ego filter and lands at most
@@ -82,20 +116,83 @@ def mark_points(points: np.ndarray, max_z: float, max_xy: float, box_x_min: floa
     t = grid_from_sensor
     inv_cell = 1.0 / mrf_cell_m
     if points.shape[1] == 4:
-        _mark_strided(flat, 4, max_z, max_xy, box_x_min, box_x_max, box_half_width, min_range, t,
-                      resolution, cells, inv_cell, rings, keep, u, v, cell)
+        _mark_strided(
+            flat,
+            4,
+            max_z,
+            max_xy,
+            box_x_min,
+            box_x_max,
+            box_half_width,
+            min_range,
+            t,
+            resolution,
+            cells,
+            inv_cell,
+            rings,
+            keep,
+            u,
+            v,
+            cell,
+        )
     elif points.shape[1] == 3:
-        _mark_strided(flat, 3, max_z, max_xy, box_x_min, box_x_max, box_half_width, min_range, t,
-                      resolution, cells, inv_cell, rings, keep, u, v, cell)
+        _mark_strided(
+            flat,
+            3,
+            max_z,
+            max_xy,
+            box_x_min,
+            box_x_max,
+            box_half_width,
+            min_range,
+            t,
+            resolution,
+            cells,
+            inv_cell,
+            rings,
+            keep,
+            u,
+            v,
+            cell,
+        )
     else:
-        _mark_strided(flat, points.shape[1], max_z, max_xy, box_x_min, box_x_max, box_half_width,
-                      min_range, t, resolution, cells, inv_cell, rings, keep, u, v, cell)
+        _mark_strided(
+            flat,
+            points.shape[1],
+            max_z,
+            max_xy,
+            box_x_min,
+            box_x_max,
+            box_half_width,
+            min_range,
+            t,
+            resolution,
+            cells,
+            inv_cell,
+            rings,
+            keep,
+            u,
+            v,
+            cell,
+        )
 
 
 @numba.njit(cache=True, nogil=True)
-def compact_points(points: np.ndarray, keep: np.ndarray, u: np.ndarray, v: np.ndarray, cell: np.ndarray,
-                   write_xyz: bool, bin_mrf: bool, out: np.ndarray, pu: np.ndarray, pv: np.ndarray,
-                   cell_of: np.ndarray, z_max: np.ndarray, z_min: np.ndarray) -> int:
+def compact_points(
+    points: np.ndarray,
+    keep: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    cell: np.ndarray,
+    write_xyz: bool,
+    bin_mrf: bool,
+    out: np.ndarray,
+    pu: np.ndarray,
+    pv: np.ndarray,
+    cell_of: np.ndarray,
+    z_max: np.ndarray,
+    z_min: np.ndarray,
+) -> int:
     """Gather the kept returns of ``mark_points``; returns their count n.
 
     ``pu[:n]``, ``pv[:n]`` get their grid coordinates, ``out[:n]`` their sensor-frame xyz when
@@ -124,12 +221,32 @@ def compact_points(points: np.ndarray, keep: np.ndarray, u: np.ndarray, v: np.nd
 
 
 @numba.njit(cache=True, nogil=True)
-def select_and_bin(points: np.ndarray, max_z: float, max_xy: float, box_x_min: float, box_x_max: float,
-                   box_half_width: float, min_range: float, grid_from_sensor: np.ndarray, resolution: float,
-                   cells: int, mrf_cell_m: float, rings: int, write_xyz: bool, bin_mrf: bool,
-                   keep: np.ndarray, u: np.ndarray, v: np.ndarray, cell: np.ndarray, out: np.ndarray,
-                   pu: np.ndarray, pv: np.ndarray, cell_of: np.ndarray, z_max: np.ndarray,
-                   z_min: np.ndarray) -> int:
+def select_and_bin(
+    points: np.ndarray,
+    max_z: float,
+    max_xy: float,
+    box_x_min: float,
+    box_x_max: float,
+    box_half_width: float,
+    min_range: float,
+    grid_from_sensor: np.ndarray,
+    resolution: float,
+    cells: int,
+    mrf_cell_m: float,
+    rings: int,
+    write_xyz: bool,
+    bin_mrf: bool,
+    keep: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    cell: np.ndarray,
+    out: np.ndarray,
+    pu: np.ndarray,
+    pv: np.ndarray,
+    cell_of: np.ndarray,
+    z_max: np.ndarray,
+    z_min: np.ndarray,
+) -> int:
     """``mark_points`` then ``compact_points`` chunk by chunk, so the per-return scratch stays in cache.
 
     ``keep``, ``u``, ``v``, ``cell`` need SELECT_CHUNK entries; returns the count n of kept returns.
@@ -142,17 +259,46 @@ def select_and_bin(points: np.ndarray, max_z: float, max_xy: float, box_x_min: f
     for start in range(0, total, SELECT_CHUNK):
         stop = min(start + SELECT_CHUNK, total)
         chunk = points[start:stop]
-        mark_points(chunk, max_z, max_xy, box_x_min, box_x_max, box_half_width, min_range, grid_from_sensor,
-                    resolution, cells, mrf_cell_m, rings, keep, u, v, cell)
-        n += compact_points(chunk, keep, u, v, cell, write_xyz, bin_mrf, out[n:], pu[n:], pv[n:],
-                            cell_of[n:], z_max, z_min)
+        mark_points(
+            chunk,
+            max_z,
+            max_xy,
+            box_x_min,
+            box_x_max,
+            box_half_width,
+            min_range,
+            grid_from_sensor,
+            resolution,
+            cells,
+            mrf_cell_m,
+            rings,
+            keep,
+            u,
+            v,
+            cell,
+        )
+        n += compact_points(
+            chunk, keep, u, v, cell, write_xyz, bin_mrf, out[n:], pu[n:], pv[n:], cell_of[n:], z_max, z_min
+        )
     return n
 
 
 @numba.njit(cache=True, nogil=True)
-def select_points(points: np.ndarray, max_z: float, max_xy: float, box_x_min: float, box_x_max: float,
-                  box_half_width: float, min_range: float, grid_from_sensor: np.ndarray,
-                  resolution: float, cells: int, out: np.ndarray, pu: np.ndarray, pv: np.ndarray) -> int:
+def select_points(
+    points: np.ndarray,
+    max_z: float,
+    max_xy: float,
+    box_x_min: float,
+    box_x_max: float,
+    box_half_width: float,
+    min_range: float,
+    grid_from_sensor: np.ndarray,
+    resolution: float,
+    cells: int,
+    out: np.ndarray,
+    pu: np.ndarray,
+    pv: np.ndarray,
+) -> int:
     """Keep the returns that survive the crop and the ego filter; returns their count n.
 
     ``points`` is a C-contiguous N×k float32 sweep; ``out[:n]`` receives the kept returns in the
@@ -165,15 +311,38 @@ def select_points(points: np.ndarray, max_z: float, max_xy: float, box_x_min: fl
     u = np.empty(count, dtype=np.int32)
     v = np.empty(count, dtype=np.int32)
     cell = np.empty(count, dtype=np.int32)
-    mark_points(points, max_z, max_xy, box_x_min, box_x_max, box_half_width, min_range, grid_from_sensor,
-                resolution, cells, 1.0, 0, keep, u, v, cell)
+    mark_points(
+        points,
+        max_z,
+        max_xy,
+        box_x_min,
+        box_x_max,
+        box_half_width,
+        min_range,
+        grid_from_sensor,
+        resolution,
+        cells,
+        1.0,
+        0,
+        keep,
+        u,
+        v,
+        cell,
+    )
     no_cells = np.empty(0, dtype=np.float32)
     return compact_points(points, keep, u, v, cell, True, False, out, pu, pv, cell, no_cells, no_cells)
 
 
 @numba.njit(cache=True, nogil=True)
-def flag_and_rasterise(cell_of: np.ndarray, cell_ground: np.ndarray, pu: np.ndarray, pv: np.ndarray,
-                       n: int, is_ground: np.ndarray, occupied: np.ndarray) -> None:
+def flag_and_rasterise(
+    cell_of: np.ndarray,
+    cell_ground: np.ndarray,
+    pu: np.ndarray,
+    pv: np.ndarray,
+    n: int,
+    is_ground: np.ndarray,
+    occupied: np.ndarray,
+) -> None:
     """Per-point ``mrf`` ground flags from the cell labels, and ``rasterise_obstacles``, in one pass."""
     h, w = occupied.shape
     occupied[:, :] = 0
@@ -190,8 +359,9 @@ def flag_and_rasterise(cell_of: np.ndarray, cell_ground: np.ndarray, pu: np.ndar
 
 
 @numba.njit(cache=True, nogil=True)
-def rasterise_obstacles(pu: np.ndarray, pv: np.ndarray, is_ground: np.ndarray, n: int,
-                        occupied: np.ndarray) -> None:
+def rasterise_obstacles(
+    pu: np.ndarray, pv: np.ndarray, is_ground: np.ndarray, n: int, occupied: np.ndarray
+) -> None:
     """Mark the cell of every non-ground return that falls inside the grid as occupied."""
     h, w = occupied.shape
     occupied[:, :] = 0
@@ -205,8 +375,14 @@ def rasterise_obstacles(pu: np.ndarray, pv: np.ndarray, is_ground: np.ndarray, n
 
 
 @numba.njit(cache=True, nogil=True)
-def ego_footprint(grid_from_sensor: np.ndarray, resolution: float, box_x_min: float, box_x_max: float,
-                  box_half_width: float, ego: np.ndarray) -> None:
+def ego_footprint(
+    grid_from_sensor: np.ndarray,
+    resolution: float,
+    box_x_min: float,
+    box_x_max: float,
+    box_half_width: float,
+    ego: np.ndarray,
+) -> None:
     """Cells whose centre lies in the ego box (sensor x/y, heading of the sensor in the grid frame)."""
     h, w = ego.shape
     yaw = math.atan2(grid_from_sensor[1, 0], grid_from_sensor[0, 0])
@@ -224,9 +400,18 @@ def ego_footprint(grid_from_sensor: np.ndarray, resolution: float, box_x_min: fl
 
 
 @numba.njit(cache=True, nogil=True)
-def label_cells(occupied: np.ndarray, free: np.ndarray, ego: np.ndarray, use_ego: bool,
-                mass_occupied: float, mass_free: float, mass_ego: float, labels: np.ndarray,
-                m_o: np.ndarray, m_f: np.ndarray) -> None:
+def label_cells(
+    occupied: np.ndarray,
+    free: np.ndarray,
+    ego: np.ndarray,
+    use_ego: bool,
+    mass_occupied: float,
+    mass_free: float,
+    mass_ego: float,
+    labels: np.ndarray,
+    m_o: np.ndarray,
+    m_f: np.ndarray,
+) -> None:
     """Label each cell (ego > occupied > free > unknown) and give it that label's masses."""
     h, w = labels.shape
     for i in range(h):
@@ -286,8 +471,9 @@ class MeasurementBuilder:
         self.pv = np.empty(self._capacity, dtype=np.int32)
         self.cell_of = np.empty(self._capacity, dtype=np.int32)
 
-    def __call__(self, points: np.ndarray,
-                 grid_from_sensor: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def __call__(
+        self, points: np.ndarray, grid_from_sensor: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Labels (H,W) uint8 and masses m_o, m_f (H,W) float32 of one sweep (views of reused buffers)."""
         cfg = self.config
         points = _as_points(points)
@@ -300,15 +486,45 @@ class MeasurementBuilder:
         g, e = cfg.ground, cfg.ego
         gr = self.ground
         mrf = g.method == "mrf"
-        n = select_and_bin(points, g.max_z_m, g.max_xy_m, e.box_x_min_m, e.box_x_max_m, e.box_half_width_m,
-                           e.min_range_m, t, res, size, g.mrf_cell_m, gr.rings if mrf else 0, not mrf, mrf,
-                           self._keep, self._u, self._v, self._cell, self.xyz, self.pu, self.pv, self.cell_of,
-                           gr._z_max, gr._z_min)
+        n = select_and_bin(
+            points,
+            g.max_z_m,
+            g.max_xy_m,
+            e.box_x_min_m,
+            e.box_x_max_m,
+            e.box_half_width_m,
+            e.min_range_m,
+            t,
+            res,
+            size,
+            g.mrf_cell_m,
+            gr.rings if mrf else 0,
+            not mrf,
+            mrf,
+            self._keep,
+            self._u,
+            self._v,
+            self._cell,
+            self.xyz,
+            self.pu,
+            self.pv,
+            self.cell_of,
+            gr._z_max,
+            gr._z_min,
+        )
         if mrf:
-            mrf_label_cells(gr._z_max, gr._z_min, g.mrf_threshold_m, g.empty_ground_z_m, gr.rings,
-                            gr._h_ground, gr._cell_ground)
-            flag_and_rasterise(self.cell_of, gr._cell_ground, self.pu, self.pv, n, self.is_ground,
-                               self.occupied)
+            mrf_label_cells(
+                gr._z_max,
+                gr._z_min,
+                g.mrf_threshold_m,
+                g.empty_ground_z_m,
+                gr.rings,
+                gr._h_ground,
+                gr._cell_ground,
+            )
+            flag_and_rasterise(
+                self.cell_of, gr._cell_ground, self.pu, self.pv, n, self.is_ground, self.occupied
+            )
         else:
             gr.classify(self.xyz, n, self.is_ground)
             rasterise_obstacles(self.pu, self.pv, self.is_ground, n, self.occupied)
@@ -321,10 +537,21 @@ class MeasurementBuilder:
         else:
             free_space_reference(su, sv, self._targets, self.occupied, self.free)
         if cfg.ego.footprint:
-            ego_footprint(t, res, cfg.ego.box_x_min_m, cfg.ego.box_x_max_m, cfg.ego.box_half_width_m,
-                          self.ego)
-        label_cells(self.occupied, self.free, self.ego, cfg.ego.footprint, cfg.masses.occupied,
-                    cfg.masses.free, cfg.masses.ego, self.labels, self.m_o, self.m_f)
+            ego_footprint(
+                t, res, cfg.ego.box_x_min_m, cfg.ego.box_x_max_m, cfg.ego.box_half_width_m, self.ego
+            )
+        label_cells(
+            self.occupied,
+            self.free,
+            self.ego,
+            cfg.ego.footprint,
+            cfg.masses.occupied,
+            cfg.masses.free,
+            cfg.masses.ego,
+            self.labels,
+            self.m_o,
+            self.m_f,
+        )
         return self.labels, self.m_o, self.m_f
 
 
@@ -337,8 +564,9 @@ def _as_points(points: np.ndarray) -> np.ndarray:
     return points
 
 
-def measurement_grid(points: np.ndarray, config: GridConfig,
-                     grid_from_sensor: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def measurement_grid(
+    points: np.ndarray, config: GridConfig, grid_from_sensor: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Labels (H,W) uint8 {0 unknown, 1 occupied, 2 free, 3 ego} and masses m_o, m_f (H,W) float32.
 
     One-off convenience: it allocates a fresh :class:`MeasurementBuilder`; reuse one for sequences.

@@ -72,8 +72,9 @@ def _in_fan(fan: np.ndarray, i: int, j: int, adx: np.int64, ady: np.int64) -> bo
 
 
 @numba.njit(cache=True, nogil=True)
-def free_space_ray(su: np.int64, sv: np.int64, pu: np.ndarray, pv: np.ndarray, n: int,
-                   free: np.ndarray, fan: np.ndarray) -> int:
+def free_space_ray(
+    su: np.int64, sv: np.int64, pu: np.ndarray, pv: np.ndarray, n: int, free: np.ndarray, fan: np.ndarray
+) -> int:
     """Mark every cell crossed by the rays sensor → (pu, pv)[:n] in ``free`` (uint8, H×W).
 
     Each ray is clipped to the grid up front, then walked backwards from its last cell inside the
@@ -111,7 +112,7 @@ def free_space_ray(su: np.int64, sv: np.int64, pu: np.ndarray, pv: np.ndarray, n
         if 0 <= ei < h and 0 <= ej < w:
             if ei == ci:
                 if ej > reach_j_up:
-                    free[ci, reach_j_up + 1:ej + 1] = 1
+                    free[ci, reach_j_up + 1 : ej + 1] = 1
                     walked += ej - reach_j_up
                     reach_j_up = ej
                 elif ej < min(reach_j_down, cj):
@@ -121,7 +122,7 @@ def free_space_ray(su: np.int64, sv: np.int64, pu: np.ndarray, pv: np.ndarray, n
                 continue
             if ej == cj:
                 if ei > reach_i_up:
-                    free[reach_i_up + 1:ei + 1, cj] = 1
+                    free[reach_i_up + 1 : ei + 1, cj] = 1
                     walked += ei - reach_i_up
                     reach_i_up = ei
                 elif ei < min(reach_i_down, ci):
@@ -191,8 +192,9 @@ def free_space_ray(su: np.int64, sv: np.int64, pu: np.ndarray, pv: np.ndarray, n
 
 
 @numba.njit(cache=True, nogil=True)
-def traverse_until_occupied(su: np.int64, sv: np.int64, pu: np.int64, pv: np.int64,
-                            occupied: np.ndarray, free: np.ndarray) -> None:
+def traverse_until_occupied(
+    su: np.int64, sv: np.int64, pu: np.int64, pv: np.int64, occupied: np.ndarray, free: np.ndarray
+) -> None:
     """Forward Amanatides–Woo walk sensor → (pu, pv), marking free until an occupied cell or the edge."""
     h, w = free.shape
     i = su >> FRAC_BITS
@@ -239,8 +241,9 @@ def boundary_targets(size: int, rays: int) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def free_space_reference(su: np.int64, sv: np.int64, targets: np.ndarray, occupied: np.ndarray,
-                         free: np.ndarray) -> None:
+def free_space_reference(
+    su: np.int64, sv: np.int64, targets: np.ndarray, occupied: np.ndarray, free: np.ndarray
+) -> None:
     """The paper's boundary rays: free up to the first occupied cell along each."""
     for r in range(targets.shape[0]):
         traverse_until_occupied(su, sv, targets[r, 0], targets[r, 1], occupied, free)

@@ -41,8 +41,8 @@ def _box_corners(box: np.void) -> np.ndarray:
     return local @ rot.T + np.array([box["x"], box["y"]])
 
 
-def _frame_boxes(shard: Shard, k: int) -> np.ndarray:
-    boxes = shard.boxes
+def _frame_boxes(boxes: np.ndarray, k: int) -> np.ndarray:
+    """The rows of a shard's box table that belong to frame ``k``."""
     return boxes[boxes["frame"] == k] if len(boxes) else boxes
 
 
@@ -54,7 +54,7 @@ def render_frame(shard_path: str | Path, out: str | Path, frame: int = -1, scale
         if not 0 <= k < n:
             raise GridgenError(f"{shard_path}: frame {frame} is out of range (the shard has {n} frames)")
         image = frame_image(
-            shard.masses(k, k + 1)[0], _frame_boxes(shard, k), shard.config.grid.resolution_m, scale
+            shard.masses(k, k + 1)[0], _frame_boxes(shard.boxes, k), shard.config.grid.resolution_m, scale
         )
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -71,8 +71,9 @@ def render_animation(shard_path: str | Path, out: str | Path, fps: float = 10.0,
         raise GridgenError(f"{out}: animations are written as .gif or .mp4")
     with Shard(shard_path) as shard:
         res = shard.config.grid.resolution_m
+        boxes = shard.boxes  # read once, not once per frame
         frames = (
-            frame_image(shard.masses(k, k + 1)[0], _frame_boxes(shard, k), res, scale)
+            frame_image(shard.masses(k, k + 1)[0], _frame_boxes(boxes, k), res, scale)
             for k in range(len(shard))
         )
         if suffix == ".gif":

@@ -239,8 +239,10 @@ class Shard:
         self._file: h5py.File | None = None
         with h5py.File(self.path, "r") as f:
             self.attrs = {k: _plain(v) for k, v in f.attrs.items()}
+            check_attrs(self.path, self.attrs)
+            if "masses" not in f:
+                raise ShardError(f"{self.path}: no 'masses' dataset")
             self._len = int(f["masses"].shape[0])
-        check_attrs(self.path, self.attrs)
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()

@@ -146,6 +146,7 @@ def test_convert_refuses_bad_arguments(synth_kitti_root, tmp_path):
     run("convert", synth_kitti_root, "-o", tmp_path, "--set", "grid.size=7", code=2)
     run("convert", synth_kitti_root, "-o", tmp_path, "--set", "nonsense", code=2)
     run("convert", synth_kitti_root, "-o", tmp_path, "--format", "nope", code=2)
+    run("convert", synth_kitti_root, "-o", tmp_path, "--nominal-rate", 0, code=2)
     run("convert", synth_kitti_root, "-o", tmp_path, "--address", "127.0.0.1:1", code=2)
     run("convert", tmp_path / "nowhere", "-o", tmp_path, code=2)
 

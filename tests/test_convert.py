@@ -53,6 +53,7 @@ def test_rerun_skips_finished_logs_and_force_redoes_them(synth_kitti_root, tmp_p
     convert([synth_kitti_root], _options(out), progress=False)
     again = convert([synth_kitti_root], _options(out), progress=False)
     assert [r.status for r in again] == ["up-to-date", "up-to-date"]
+    assert [r.frames for r in again] == [12, 12]
     changed = convert(
         [synth_kitti_root], _options(out, config=SMALL.with_overrides({"aging.alpha": 0.8})), progress=False
     )
@@ -297,3 +298,15 @@ def test_boxes_move_into_the_grid_frame():
     table = boxes_to_grid(boxes, sensor, grid)
     assert table["x"][0] == pytest.approx(0.0, abs=1e-5) and table["y"][0] == pytest.approx(10.0)
     assert table["yaw"][0] == pytest.approx(np.pi / 2) and table["length"][0] == 4.0
+
+
+def test_a_foreign_h5_in_the_output_is_replaced_not_fatal(synth_kitti_root, tmp_path):
+    import h5py
+
+    out = tmp_path / "out"
+    out.mkdir()
+    name = drive_dirs(synth_kitti_root)[0].name
+    with h5py.File(out / f"{name}.h5", "w") as f:
+        f["x"] = 1
+    results = convert([synth_kitti_root], _options(out), progress=False)
+    assert [r.status for r in results] == ["converted", "converted"]

@@ -92,3 +92,25 @@ def test_bad_frame_goes_to_on_error_and_reading_continues(kitti_copy):
     frames = list(KittiRawDrive(drive).frames(errors.append))
     assert len(frames) == 11 and len(errors) == 1
     assert errors[0].frame == 3 and str(bins[3]) in str(errors[0]) and "multiple of 16" in str(errors[0])
+
+
+def test_identity_poses_keep_world_frame_box_speeds(synth_kitti_root):
+    drive = drive_dirs(synth_kitti_root)[0]
+    with_oxts = list(KittiRawDrive(drive).frames())
+    identity = list(KittiRawDrive(drive, SourceOptions(poses="identity")).frames())
+    for a, b in zip(with_oxts, identity, strict=True):
+        np.testing.assert_allclose(a.boxes["speed_mps"], b.boxes["speed_mps"])
+        assert np.array_equal(a.boxes["moving"], b.boxes["moving"])
+
+
+def test_identity_includes_the_calibration(synth_kitti_root, tmp_path):
+    import shutil
+
+    drive = drive_dirs(synth_kitti_root)[0]
+    copy = tmp_path / drive.parent.name
+    shutil.copytree(drive.parent, copy)
+    log = KittiRawDrive(copy / drive.name)
+    before = log.identity()
+    calib = copy / "calib_imu_to_velo.txt"
+    calib.write_text(calib.read_text() + "\n")
+    assert log.identity() != before

@@ -99,6 +99,11 @@ def test_refuses_other_files(tmp_path):
         f.create_dataset("masses", data=np.zeros((1, 2, 4, 4), np.uint8))
     with pytest.raises(ShardError, match="not a gridgen shard"):
         Shard(path)
+    empty = tmp_path / "empty.h5"
+    with h5py.File(empty, "w"):
+        pass
+    with pytest.raises(ShardError, match="not a gridgen shard"):
+        Shard(empty)
 
 
 def test_measurements_required_when_asked(tmp_path):

@@ -119,3 +119,16 @@ class LogSource(ABC):
             total += st.st_size
             latest = max(latest, st.st_mtime_ns)
         return {"path": str(self.path.resolve()), "files": len(files), "bytes": total, "mtime_ns": latest}
+
+
+def identity_with_file(identity: dict[str, object], extra: Path) -> dict[str, object]:
+    """A log identity extended by one more file (when it exists)."""
+    if not extra.is_file():
+        return identity
+    st = extra.stat()
+    return {
+        **identity,
+        "files": int(identity["files"]) + 1,
+        "bytes": int(identity["bytes"]) + st.st_size,
+        "mtime_ns": max(int(identity["mtime_ns"]), st.st_mtime_ns),
+    }

@@ -15,7 +15,7 @@ import numpy as np
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
 from gridgen.sources import register_source
-from gridgen.sources.base import LogSource, OnError, raise_error
+from gridgen.sources.base import LogSource, OnError, identity_with_file, raise_error
 from gridgen.sources.points import read_velodyne_bin
 
 
@@ -87,19 +87,6 @@ def read_times(path: Path) -> list[float | str]:
             continue
         out.append(value if np.isfinite(value) else f"non-finite timestamp on line {number} of {path}")
     return out
-
-
-def identity_with_file(identity: dict[str, object], extra: Path) -> dict[str, object]:
-    """A log identity extended by one more file (when it exists)."""
-    if not extra.is_file():
-        return identity
-    st = extra.stat()
-    return {
-        **identity,
-        "files": int(identity["files"]) + 1,
-        "bytes": int(identity["bytes"]) + st.st_size,
-        "mtime_ns": max(int(identity["mtime_ns"]), st.st_mtime_ns),
-    }
 
 
 @register_source

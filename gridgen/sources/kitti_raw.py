@@ -18,7 +18,7 @@ import numpy as np
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import BOX_DTYPE, Frame, empty_boxes, is_moving
 from gridgen.sources import register_source
-from gridgen.sources.base import LogSource, OnError, raise_error
+from gridgen.sources.base import LogSource, OnError, identity_with_file, raise_error
 from gridgen.sources.kitti_tracklets import Tracklet, read_tracklets
 from gridgen.sources.points import read_velodyne_bin
 
@@ -207,10 +207,18 @@ class KittiRawDrive(LogSource):
                 times[frame_no] = stamps[frame_no]
         return times
 
+    def identity(self) -> dict[str, object]:
+        """The drive's files plus the calibration beside it, which shapes every pose."""
+        return identity_with_file(super().identity(), self.calib_path)
+
     def _poses(self) -> dict[int, np.ndarray | FrameError]:
-        """Sensor pose of every sweep by frame number (OXTS files are small: read them all up front)."""
+        """Sensor pose of every sweep: from OXTS with ``poses="auto"``, else the identity."""
         if self.options.poses != "auto":
             return {int(b.stem): np.eye(4) for b in self._bins}
+        return self._oxts_poses()
+
+    def _oxts_poses(self) -> dict[int, np.ndarray | FrameError]:
+        """Sensor pose of every sweep from OXTS (the files are small: read them all up front)."""
         imu_from_velo = np.linalg.inv(imu_to_velo(self.calib_path))
         poses: dict[int, np.ndarray | FrameError] = {}
         scale = origin = None
@@ -231,9 +239,16 @@ class KittiRawDrive(LogSource):
         return poses
 
     def _boxes(self, poses: dict, times: dict) -> dict[int, np.ndarray]:
+        """Boxes by frame; speeds need world poses, so without ``poses="auto"`` they come from OXTS when
+        the drive has it, and are 0 (never "moving") when it has not."""
         path = self.path / "tracklet_labels.xml"
         if not path.exists():
             return {}
+        if self.options.poses != "auto":
+            try:
+                poses = self._oxts_poses() if self._oxts_dir.is_dir() else {}
+            except ReaderError:
+                poses = {}
         good_poses = {k: v for k, v in poses.items() if isinstance(v, np.ndarray)}
         good_times = {k: v for k, v in times.items() if isinstance(v, int)}
         return boxes_by_frame(read_tracklets(path), good_poses, good_times)

@@ -21,8 +21,8 @@ import numpy as np
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
 from gridgen.sources import register_source
-from gridgen.sources.base import LogSource, OnError, raise_error
-from gridgen.sources.kitti_odometry import identity_with_file, read_pose_file, read_times
+from gridgen.sources.base import LogSource, OnError, identity_with_file, raise_error
+from gridgen.sources.kitti_odometry import read_pose_file, read_times
 from gridgen.sources.points import finite_points
 
 SUFFIXES = (".pcd", ".ply")
