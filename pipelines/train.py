@@ -52,6 +52,7 @@ launch-bound, so ``compile = true`` is worth trying there. On CPUs use the quick
 from __future__ import annotations
 
 import csv
+import functools
 import inspect
 import json
 import math
@@ -405,12 +406,13 @@ def make_split(config: TrainConfig, log_names: list[str]) -> SplitSpec:
 def build_model(name: str, kwargs: dict[str, Any], grid_size: int) -> tuple[nn.Module, dict[str, Any]]:
     """``models.build`` with the grid size filled in for models that fix their input size."""
     kwargs = dict(kwargs)
-    model = models.build(name, **kwargs)
-    size = getattr(model, "input_size", None)
-    if size is not None and "input_size" not in kwargs and tuple(size) != (grid_size, grid_size):
-        kwargs["input_size"] = [grid_size, grid_size]
-        model = models.build(name, **kwargs)
-    return model, kwargs
+    if "input_size" not in kwargs:
+        try:  # models whose parameters depend on the grid size take it; build once, at the right size
+            model = models.build(name, **kwargs, input_size=[grid_size, grid_size])
+        except TypeError:
+            return models.build(name, **kwargs), kwargs
+        return model, {**kwargs, "input_size": [grid_size, grid_size]}
+    return models.build(name, **kwargs), kwargs
 
 
 def has_error_mode(model: nn.Module) -> bool:
@@ -443,11 +445,18 @@ def stage_loss(
     if stage == "t+1" and error_mode:
         _, errors = model(frames, window, return_errors=True)
         errors = errors.float()
-        lam = layer_weights(config.layer_weights, errors.shape[-1]).to(errors.device, errors.dtype)
-        w = frame_weights(window, n_ctx, errors.device).to(errors.dtype)
+        lam, w = loss_weights(tuple(config.layer_weights), errors.shape[-1], window, n_ctx, errors.device)
         return ((errors * lam).sum(-1) * w).sum(-1).mean()
     predictions = model(frames, window if stage == "t+1" else n_ctx)
     return 0.5 * (predictions[:, n_ctx:].float() - frames[:, n_ctx:]).abs().mean()
+
+
+@functools.lru_cache(maxsize=16)
+def loss_weights(
+    weights: tuple[float, ...], n_layers: int, window: int, n_context: int, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(λ, w_t) on ``device``, made once per run: no host-to-device copy inside the training step."""
+    return layer_weights(list(weights), n_layers).to(device), frame_weights(window, n_context, device)
 
 
 def layer_weights(weights: list[float], n_layers: int) -> torch.Tensor:
@@ -735,9 +744,8 @@ class Trainer:
             frames = batch["frames"].to(self.rt.device)
             with self._autocast():
                 loss = stage_loss(unwrap(self.net), frames, stage, self.config, self.error_mode)
-            total += torch.tensor(
-                [loss.item() * len(frames), len(frames)], dtype=torch.float64, device=total.device
-            )
+            total[0] += loss.detach().double() * len(frames)  # summed on the device: one sync at the end
+            total[1] += len(frames)
         if self.rt.distributed:
             torch.distributed.all_reduce(total)
         return float(total[0] / total[1])
