@@ -33,6 +33,8 @@ class IcpSettings:
         normal_radius_m: neighbourhood radius of the target's normal estimates.
         stages: (max correspondence distance m, iterations) pairs, coarse to fine.
         min_correspondences: fewer matched points than this means the registration failed.
+        max_lost_sweeps: after this many unregistered sweeps in a row (or at once when the last good
+            sweep is too sparse to register against) the latest sweep becomes the new reference.
         backend: ``auto`` (open3d when installed), ``open3d`` or ``numpy``.
     """
 
@@ -42,6 +44,7 @@ class IcpSettings:
     normal_radius_m: float = 1.0
     stages: tuple[tuple[float, int], ...] = ((2.0, 10), (1.0, 10), (0.5, 20))
     min_correspondences: int = 100
+    max_lost_sweeps: int = 3
     backend: str = "auto"
 
     def __post_init__(self) -> None:
@@ -94,13 +97,22 @@ def _estimate(frames: Iterable[Frame], settings: IcpSettings, on_error: OnError)
                     )
             except FrameError as err:
                 on_error(err)
-                skipped += 1
+                if too_sparse(previous, settings) or skipped + 1 >= settings.max_lost_sweeps:
+                    pose = pose @ guess  # dead-reckon to this sweep and register the next ones against it
+                    previous, skipped = points, 0
+                else:
+                    skipped += 1
                 continue
             pose = pose @ relative
             velocity = _fractional_motion(relative, skipped + 1)
             skipped = 0
         previous = points
         yield dataclasses.replace(frame, sensor_pose=pose.copy())
+
+
+def too_sparse(points: np.ndarray, settings: IcpSettings) -> bool:
+    """Whether a reference sweep has too few registration targets (after downsampling) to ever match."""
+    return len(voxel_downsample(points, settings.voxel_m / 2)) < settings.min_correspondences
 
 
 def crop_range(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:

@@ -380,3 +380,22 @@ def test_open3d_backend_is_optional() -> None:
                     IcpSettings(backend="open3d"),
                 )
             )
+
+
+def test_icp_recovers_after_a_sweep_it_cannot_register() -> None:
+    rng = np.random.default_rng(3)
+    scene = box_scene(rng)
+    blob = rng.normal(0.0, 0.05, (500, 3)) + [3.0, 0.0, 0.0]  # a near-empty, blocked sweep
+    sweeps = [blob] + [scene - [0.5 * k, 0.0, 0.0] for k in range(1, 6)]
+    frames = [
+        Frame(
+            t_ns=k * 100_000_000, points=p.astype(np.float32), sensor_pose=np.eye(4), index=k, source=f"s{k}"
+        )
+        for k, p in enumerate(sweeps)
+    ]
+    errors: list = []
+    out = list(estimate_poses(frames, on_error=errors.append))
+    assert len(errors) == 1 and errors[0].frame == 1
+    assert [f.index for f in out] == [0, 2, 3, 4, 5]
+    steps = np.diff([f.sensor_pose[0, 3] for f in out[1:]])
+    np.testing.assert_allclose(steps, 0.5, atol=0.05)

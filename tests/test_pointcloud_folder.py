@@ -391,3 +391,13 @@ def test_folder_without_poses_gets_lidar_odometry(tmp_path: Path) -> None:
     for k, frame in enumerate(frames):
         np.testing.assert_allclose(frame.sensor_pose[:3, 3], [0.7 * k, 0.05 * k, 0.0], atol=0.03)
         np.testing.assert_allclose(frame.sensor_pose[:3, :3], np.eye(3), atol=2e-3)
+
+
+def test_time_named_files_are_read_in_time_order(tmp_path: Path) -> None:
+    folder = tmp_path / "clouds"
+    folder.mkdir()
+    for seconds in (8, 9, 10, 11):
+        (folder / f"{seconds}.000000.pcd").write_bytes(pcd_bytes(cloud(seed=seconds), "binary"))
+    source = PointCloudFolderSource(folder, SourceOptions(poses="identity"))
+    frames = list(source.frames())
+    assert [f.t_ns for f in frames] == [8_000_000_000, 9_000_000_000, 10_000_000_000, 11_000_000_000]

@@ -663,3 +663,14 @@ def test_real_rosbag2_converts_with_identity_poses(topic, n_points):
         root / "outlier.mcap_0.mcap", SourceOptions(poses="identity", pointcloud_topic=topic)
     ).frames()
     np.testing.assert_array_equal(same.points, frame.points)
+
+
+def test_ros1_style_frame_ids_with_a_leading_slash():
+    from gridgen.sources.ros_log import PoseSource
+
+    tf = TfBuffer()
+    tf.add("/odom", "/base_link", 0, (1.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+    tf.add("/odom", "/base_link", 10, (2.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+    tf.add("/base_link", "/velodyne", 0, (0.0, 0.0, 1.7), (0.0, 0.0, 0.0, 1.0), static=True)
+    assert PoseSource("bag", tf, None, "/tf").fixed_for("/velodyne") == "odom"
+    assert PoseSource("bag", tf, "/odom", "/tf").fixed_for("velodyne") == "odom"

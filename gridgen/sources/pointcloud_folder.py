@@ -397,8 +397,13 @@ class PointCloudFolderSource(LogSource):
 
     @property
     def sweeps(self) -> list[Path]:
-        """The cloud files, sorted by name."""
-        return sorted(p for p in self.path.iterdir() if p.suffix.lower() in SUFFIXES and p.is_file())
+        """The cloud files in time order when every name is a timestamp (``9.5.pcd`` before ``10.0.pcd``),
+        else sorted by name."""
+        files = sorted(p for p in self.path.iterdir() if p.suffix.lower() in SUFFIXES and p.is_file())
+        times = [stem_time_ns(p.stem) for p in files]
+        if files and all(t is not None for t in times):
+            files = [p for _, p in sorted(zip(times, files, strict=True))]
+        return files
 
     def __len__(self) -> int:
         return len(self.sweeps)

@@ -23,7 +23,7 @@ from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
 from gridgen.sources.base import LogSource, OnError, raise_error
 from gridgen.sources.pointcloud2 import decode_message
-from gridgen.sources.tf import TfBuffer, TfError, TfExtrapolationError
+from gridgen.sources.tf import TfBuffer, TfError, TfExtrapolationError, frame_name
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 TFMESSAGE = "tf2_msgs/msg/TFMessage"
@@ -151,13 +151,13 @@ class PoseSource:
         if not frame_id:
             raise ReaderError(self.path, "the PointCloud2 messages have an empty header.frame_id")
         known = self.tf.frames
-        if frame_id not in known:
+        if frame_name(frame_id) not in known:
             raise ReaderError(
                 self.path,
                 f"cloud frame {frame_id!r} is not in the tf tree from {self.origin} "
                 f"(frames: {', '.join(sorted(known)) or 'none'}); use {POSE_FLAGS}",
             )
-        fixed = self.fixed_frame or self.tf.root(frame_id)
+        fixed = frame_name(self.fixed_frame) if self.fixed_frame else self.tf.root(frame_id)
         if fixed not in known:
             raise ReaderError(
                 self.path, f"fixed frame {fixed!r} is not in the tf tree (frames: {', '.join(sorted(known))})"

@@ -110,7 +110,7 @@ def invert(transform: np.ndarray) -> np.ndarray:
     return out
 
 
-def _frame(name: str) -> str:
+def frame_name(name: str) -> str:
     """tf frame ids with and without the ROS 1 leading slash are the same frame."""
     return name[1:] if name.startswith("/") else name
 
@@ -144,7 +144,7 @@ class TfBuffer:
             raise ValueError(f"bad transform {parent!r} -> {child!r} at {t_ns} ns: {t}, {q}")
         if not np.linalg.norm(q) > 0:
             raise ValueError(f"zero quaternion in transform {parent!r} -> {child!r} at {t_ns} ns")
-        parent, child = _frame(parent), _frame(child)
+        parent, child = frame_name(parent), frame_name(child)
         if parent == child:
             raise TfError(f"transform from frame {child!r} to itself")
         edge = self._edges.get(child)
@@ -178,12 +178,12 @@ class TfBuffer:
 
     def parent(self, frame: str) -> str | None:
         """Parent of ``frame`` (None at a root or for an unknown frame)."""
-        edge = self._edges.get(_frame(frame))
+        edge = self._edges.get(frame_name(frame))
         return edge.parent if edge else None
 
     def ancestors(self, frame: str) -> list[str]:
         """``frame`` then its parent, grandparent, ... up to its root."""
-        chain = [_frame(frame)]
+        chain = [frame_name(frame)]
         while (up := self.parent(chain[-1])) is not None:
             if up in chain:
                 raise TfError(f"tf loop: {' -> '.join([*chain, up])}")
@@ -200,7 +200,7 @@ class TfBuffer:
 
     def time_range(self, child: str) -> tuple[int, int] | None:
         """First and last sample time of the dynamic transform into ``child`` (None when static)."""
-        edge = self._edges.get(_frame(child))
+        edge = self._edges.get(frame_name(child))
         if edge is None or edge.static:
             return None
         times = edge.arrays()[0]
@@ -227,7 +227,7 @@ class TfBuffer:
 
     def lookup(self, target: str, source: str, t_ns: int) -> np.ndarray:
         """The 4x4 transform target <- source at ``t_ns`` (maps points in ``source`` into ``target``)."""
-        target, source = _frame(target), _frame(source)
+        target, source = frame_name(target), frame_name(source)
         known = self.frames
         for name in (target, source):
             if name not in known:
