@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from gridgen.sources.points import compact_finite
+from gridgen.sources.points import INTENSITY_NAMES, compact_finite
 
 # sensor_msgs/PointField datatype constants -> NumPy type (without byte order).
 POINTFIELD_TYPES: dict[int, str] = {
@@ -28,7 +28,6 @@ POINTFIELD_TYPES: dict[int, str] = {
     8: "f8",  # FLOAT64
 }
 # Names under which drivers publish the return strength, in order of preference.
-INTENSITY_NAMES = ("intensity", "i", "reflectance", "reflectivity")
 
 
 @dataclass(frozen=True)

@@ -23,10 +23,9 @@ from gridgen.frame import Frame
 from gridgen.sources import register_source
 from gridgen.sources.base import LogSource, OnError, identity_with_file, raise_error
 from gridgen.sources.kitti_odometry import read_pose_file, read_times
-from gridgen.sources.points import finite_points
+from gridgen.sources.points import INTENSITY_NAMES, finite_points
 
 SUFFIXES = (".pcd", ".ply")
-INTENSITY_NAMES = ("intensity", "reflectance", "remission", "i")
 _PCD_TYPES = {
     ("F", 4): "f4",
     ("F", 8): "f8",

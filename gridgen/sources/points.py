@@ -10,6 +10,8 @@ import numpy as np
 from gridgen.errors import FrameError
 
 KITTI_POINT_BYTES = 16  # float32 x, y, z, reflectance
+# Field names read as the 4th column, in order of preference (PointCloud2, PCD and PLY alike).
+INTENSITY_NAMES = ("intensity", "i", "reflectance", "reflectivity", "remission")
 
 
 @numba.njit(cache=True, nogil=True)

@@ -23,6 +23,7 @@ from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame, empty_boxes
 from gridgen.sources import register_source
 from gridgen.sources.base import LogSource, OnError, raise_error
+from gridgen.sources.tf import invert
 from gridgen.sources.waymo_v2 import (
     LASER_IDS,
     LASER_NAMES,
@@ -30,7 +31,6 @@ from gridgen.sources.waymo_v2 import (
     LaserCalibration,
     boxes_to_sensor,
     range_image_to_points,
-    rigid_inverse,
 )
 
 # ---------------------------------------------------------------------------------------------- CRC32C
@@ -476,7 +476,7 @@ class WaymoV1Source(LogSource):
     def _to_frame(self, record: WaymoFrameRecord, index: int) -> Frame:
         top = record.calibrations.get(TOP)
         vehicle_from_sensor = top.extrinsic if top is not None else np.eye(4)
-        sensor_from_vehicle = rigid_inverse(vehicle_from_sensor)
+        sensor_from_vehicle = invert(vehicle_from_sensor)
         parts = []
         for number, images in record.range_images.items():
             if number not in record.calibrations:

@@ -27,6 +27,7 @@ from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame, empty_boxes, is_moving
 from gridgen.sources import register_source
 from gridgen.sources.base import LogSource, OnError, raise_error
+from gridgen.sources.tf import invert
 
 LASER_NAMES = {1: "TOP", 2: "FRONT", 3: "SIDE_LEFT", 4: "SIDE_RIGHT", 5: "REAR"}
 LASER_IDS = {name: number for number, name in LASER_NAMES.items()}
@@ -99,7 +100,7 @@ def range_image_to_points(
             raise ValueError(
                 f"pixel pose image {pixel_pose.shape} does not match the range image {image.shape}"
             )
-        transforms = out @ rigid_inverse(frame_pose) @ pose_matrices(pixel_pose) @ extrinsic
+        transforms = out @ invert(frame_pose) @ pose_matrices(pixel_pose) @ extrinsic
     inclination = calibration.row_inclinations(height)
     azimuth = column_azimuths(width, extrinsic)
     return _range_image_kernel(
@@ -207,14 +208,6 @@ def boxes_to_sensor(
     boxes["speed_mps"] = speed
     boxes["moving"] = [is_moving(c, s) for c, s in zip(boxes["category"], speed, strict=True)]
     return boxes
-
-
-def rigid_inverse(transform: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid 4×4 transform (rotation transposed), defined even for a corrupt matrix."""
-    out = np.eye(4)
-    out[:3, :3] = transform[:3, :3].T
-    out[:3, 3] = -out[:3, :3] @ transform[:3, 3]
-    return out
 
 
 def track_id(object_id: str) -> int:
@@ -480,7 +473,7 @@ class _SegmentReading:
         self.use_poses = source.options.poses == "auto"
         top = calibrations.get(TOP)
         self.vehicle_from_sensor = top.extrinsic if top is not None else np.eye(4)
-        self.sensor_from_vehicle = rigid_inverse(self.vehicle_from_sensor)
+        self.sensor_from_vehicle = invert(self.vehicle_from_sensor)
         self.columns = [KEY_LASER] + [
             f"{LIDAR}.range_image_return{r}.{part}" for r in self.returns for part in ("values", "shape")
         ]

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from gridgen.frame import BOX_DTYPE, is_moving
+from gridgen.sources.kitti_raw import EARTH_RADIUS_M
 from gridgen.synth.lidar import Lidar, LidarModel, build_box_grid
 from gridgen.synth.world import SIM_DT, Town, build_town
 
@@ -54,7 +55,6 @@ OXTS_FIELDS = (
     "velmode",
     "orimode",
 )
-EARTH_RADIUS_M = 6378137.0
 GRAVITY = 9.80665
 SENSOR_HEIGHT_M = 1.73
 FRAME_PERIOD_NS = 100_000_000
