@@ -75,6 +75,12 @@ def _fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+def _one_line(exc: BaseException) -> str:
+    """An unexpected exception as ``Type: first line`` for a one-line error."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
 def _parse_sets(values: list[str] | None) -> dict[str, str]:
     overrides = {}
     for item in values or []:
@@ -302,6 +308,8 @@ def inspect(
 
     if not shard.exists():
         _fail(f"{shard}: no such file")
+    if shard.is_dir():
+        _fail(f"{shard}: is a directory; give a shard file (.h5)", code=1)
     try:
         if verify:
             result = inspect_mod.verify(shard)
@@ -333,6 +341,8 @@ def inspect(
             typer.echo(f"wrote {render_mod.render_animation(shard, animate, fps)}", err=as_json)
     except GridgenError as exc:
         _fail(str(exc), code=1)
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError) as exc:  # a damaged file: one line
+        _fail(f"{shard}: cannot read: {_one_line(exc)}", code=1)
 
 
 @app.command(rich_help_panel="Shards")

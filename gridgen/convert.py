@@ -23,7 +23,14 @@ import numpy as np
 from gridgen.config import GridConfig
 from gridgen.errors import FrameError, GridgenError, ReaderError
 from gridgen.frame import Frame
-from gridgen.shards import SHARD_BOX_DTYPE, Shard, ShardWriter, partial_path
+from gridgen.shards import (
+    NO_SPACE_ERRNOS,
+    SHARD_BOX_DTYPE,
+    Shard,
+    ShardWriter,
+    check_integrity,
+    partial_path,
+)
 from gridgen.sources import find_logs, source_class
 from gridgen.sources.base import LogSource, SourceOptions
 
@@ -69,6 +76,8 @@ class LogResult:
     frame_errors: list[str] = field(default_factory=list)
     error: str | None = None
     sha256: str | None = None
+    # [file, frame, problem] of each skipped frame (what the human summary groups by problem)
+    frame_problems: list[list] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -93,7 +102,7 @@ def convert(
     unreadable: list[ReaderError] = []
     logs = find_logs(list(inputs), options.source, options.fmt, errors=unreadable)
     _refuse_name_clashes(logs)
-    options.output.mkdir(parents=True, exist_ok=True)
+    _make_output(options.output)
     manifest = read_manifest(options.output)
     done: list[LogResult] = []
     for error in unreadable:
@@ -117,8 +126,8 @@ def convert(
                 )
                 continue
             frame_total += len(log)  # some readers open the log here: a bad one fails alone
-        except ReaderError as exc:
-            done.append(LogResult(log.name, str(log.path), "failed", error=str(exc)))
+        except Exception as exc:  # noqa: BLE001 - one bad log never stops the others
+            done.append(LogResult(log.name, str(log.path), "failed", error=log_error(log.path, exc)))
             continue
         pending.append(LogTask(log.format, str(log.path), log.name))
     for result in done:
@@ -133,6 +142,31 @@ def convert(
         results.get(log.name) or LogResult(log.name, str(log.path), "not-started", error=not_started)
         for log in logs
     ]
+
+
+def _make_output(output: Path) -> None:
+    """Create the output folder, or say in one line why it cannot be (a file, no permission)."""
+    if output.exists() and not output.is_dir():
+        raise GridgenError(f"--output {output}: is a file, not a folder")
+    try:
+        output.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise GridgenError(f"--output {output}: cannot create the folder: {exc.strerror or exc}") from None
+    if not os.access(output, os.W_OK | os.X_OK):
+        raise GridgenError(f"--output {output}: the folder is not writable")
+
+
+def log_error(path: object, exc: BaseException) -> str:
+    """One line for an exception that ended a log: gridgen's own messages as they are, others typed,
+    always naming the log."""
+    text = " ".join(str(exc).split()) if str(exc).strip() else ""
+    if not isinstance(exc, GridgenError):
+        text = f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+        if isinstance(exc, OSError) and exc.strerror:
+            text = f"{exc.filename or path}: {exc.strerror}"
+    if str(path) not in text:
+        text = f"{path}: {text}"
+    return text
 
 
 def _report(result: LogResult, manifest: dict, output: Path, on_result: Callable | None) -> None:
@@ -188,7 +222,8 @@ def _run_pool(tasks: list[LogTask], options: ConvertOptions, bar) -> Iterator[Lo
                 try:
                     result = future.result()
                 except Exception as exc:  # a worker died: report the log, keep the others
-                    result = LogResult(task.name, task.path, "failed", error=f"worker failed: {exc!r}")
+                    error = log_error(task.path, exc)
+                    result = LogResult(task.name, task.path, "failed", error=f"worker failed: {error}")
                 if bar is not None:
                     bar.update(result.frames)
                 yield result
@@ -257,13 +292,22 @@ def convert_task(
     """Convert one log; never raises for bad input (the result says what went wrong)."""
     start = time.perf_counter()
     result = LogResult(task.name, task.path, "converted")
+
+    def record(error: FrameError) -> None:
+        result.frame_errors.append(str(error))
+        result.frame_problems.append([error.path, error.frame, error.problem])
+
     try:
         log = source_class(task.fmt)(Path(task.path), options.source)
-        shard, frames = convert_log(log, options, result.frame_errors.append, advance)
+        with np.errstate(all="ignore"):  # bad values become frame errors, never terminal warnings
+            shard, frames = convert_log(log, options, record, advance)
         result.shard, result.frames = str(shard), frames
         result.sha256 = file_sha256(shard)
-    except (GridgenError, OSError, ValueError) as exc:
+    except FrameError as exc:  # --on-error stop
         result.status, result.error = "failed", str(exc)
+        result.frame_problems.append([exc.path, exc.frame, exc.problem])
+    except Exception as exc:  # noqa: BLE001 - contained: the log fails alone, named
+        result.status, result.error = "failed", log_error(task.path, exc)
     result.seconds = time.perf_counter() - start
     return result
 
@@ -271,7 +315,7 @@ def convert_task(
 def convert_log(
     log: LogSource,
     options: ConvertOptions,
-    record: Callable[[str], None] = lambda message: None,
+    record: Callable[[FrameError], None] = lambda error: None,
     advance: Callable[[int], object] | None = None,
 ) -> tuple[Path, int]:
     """Stream one log sweep by sweep into its shard; returns the shard path and the frame count.
@@ -283,7 +327,7 @@ def convert_log(
     def on_error(err: FrameError) -> None:
         if options.on_error == "stop":
             raise err
-        record(str(err))
+        record(err)
 
     builder = GridBuilder(options.config)
     path = shard_path(options.output, log.name)
@@ -343,7 +387,7 @@ def shard_path(output: Path, log_name: str) -> Path:
 def is_up_to_date(log: LogSource, options: ConvertOptions, manifest: dict) -> bool:
     """Whether ``log`` already has a complete shard from the same source content and configuration."""
     path = shard_path(options.output, log.name)
-    if not path.exists():
+    if not path.is_file():
         return False
     try:
         attrs = Shard(path).attrs
@@ -355,8 +399,11 @@ def is_up_to_date(log: LogSource, options: ConvertOptions, manifest: dict) -> bo
         return False
     if attrs.get("store_measurements", options.store_measurements) != options.store_measurements:
         return False
-    recorded = manifest.get(log.name, {}).get("sha256")
-    return recorded is None or recorded == file_sha256(path)
+    integrity = check_integrity(path)
+    if integrity is not None:  # format v2: the shard checks itself, no manifest needed
+        return not integrity
+    recorded = manifest.get(log.name, {}).get("sha256")  # a v1 shard needs its manifest entry
+    return isinstance(recorded, str) and recorded == file_sha256(path)
 
 
 def file_sha256(path: str | Path) -> str:
@@ -372,19 +419,31 @@ def read_manifest(output: Path) -> dict:
     """The output folder's manifest (log name → source, sha256, frames); empty when absent or unreadable."""
     path = Path(output) / MANIFEST
     try:
-        return json.loads(path.read_text())["logs"]
-    except (FileNotFoundError, json.JSONDecodeError, KeyError, TypeError):
+        logs = json.loads(path.read_text())["logs"]
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError, IndexError):
         return {}
+    if not isinstance(logs, dict):
+        return {}
+    return {name: entry for name, entry in logs.items() if isinstance(entry, dict)}
 
 
 def write_manifest(output: Path, logs: dict) -> None:
     """Write the manifest atomically (temporary file, then rename)."""
     path = Path(output) / MANIFEST
     tmp = partial_path(path)
-    tmp.write_text(
-        json.dumps({"format": "gridgen-manifest", "version": 1, "logs": logs}, indent=2, sort_keys=True)
-    )
-    os.replace(tmp, path)
+    text = json.dumps({"format": "gridgen-manifest", "version": 1, "logs": logs}, indent=2, sort_keys=True)
+    try:
+        with open(tmp, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        reason = exc.strerror or str(exc)
+        if exc.errno in NO_SPACE_ERRNOS:
+            reason = f"no space left ({reason})"
+        raise GridgenError(f"{path}: cannot update the manifest: {reason}; the old one is kept") from None
 
 
 def _refuse_name_clashes(logs: list[LogSource]) -> None:

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 
 from gridgen.config import GridConfig
-from gridgen.convert import MANIFEST, file_sha256
+from gridgen.convert import file_sha256, read_manifest
 from gridgen.dst import pignistic
 from gridgen.errors import GridgenError, ShardError
-from gridgen.shards import REQUIRED_ATTRS, SHARD_BOX_DTYPE, Shard, dequantize_masses
+from gridgen.shards import REQUIRED_ATTRS, SHARD_BOX_DTYPE, Shard, check_integrity, dequantize_masses
 
 # Cells are counted by their pignistic probability with the thresholds the Image Similarity metric uses.
 OCCUPIED_P = 0.85
@@ -26,7 +26,17 @@ def pignistic_u8(masses: np.ndarray) -> np.ndarray:
 
 
 def summarize(path: str | Path, block: int = 64) -> dict:
-    """Frames, duration, grid, cell-class fractions, boxes and configuration of one shard."""
+    """Frames, duration, grid, cell-class fractions, boxes and configuration of one shard.
+
+    A shard whose data cannot be read (a damaged chunk) raises :class:`ShardError` naming it.
+    """
+    try:
+        return _summarize(path, block)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ShardError(f"{path}: cannot read the shard's data (damaged?): {_reason(exc)}") from None
+
+
+def _summarize(path: str | Path, block: int) -> dict:
     with Shard(path) as shard:
         n = len(shard)
         counts = np.zeros(3, dtype=np.int64)
@@ -101,20 +111,37 @@ class Verification:
 
 
 def verify(path: str | Path, block: int = 64) -> Verification:
-    """Check schema, checksum (against the folder's manifest) and DST invariants of a shard."""
+    """Check schema, checksums and DST invariants of a shard; never raises for a damaged file.
+
+    The checksums are the shard's own (format v2: per-chunk Fletcher-32 and a SHA-256 per dataset), so no
+    manifest is needed; when a readable ``manifest.json`` lies beside the shard its SHA-256 of the whole
+    file is checked too (the only checksum a v1 shard has). An unreadable manifest counts as absent.
+    """
     path = Path(path)
     report = Verification(str(path))
     try:
         shard = Shard(path)
-    except (ShardError, OSError) as exc:
+    except ShardError as exc:
         report.problems.append(f"cannot open as a shard: {exc}")
         return report
     with shard:
-        _check_schema(shard, report)
-        if report.ok:
-            _check_values(shard, report, block)
+        try:
+            _check_schema(shard, report)
+            if report.ok:
+                _check_values(shard, report, block)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            report.problems.append(f"cannot read the shard's data (damaged?): {_reason(exc)}")
+    integrity = check_integrity(path, block)
+    if integrity is not None:
+        report.problems.extend(integrity)
+        report.checksum = "MISMATCH" if integrity else "ok"
     _check_checksum(path, shard.log_name, report)
     return report
+
+
+def _reason(exc: BaseException) -> str:
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
 def _check_schema(shard: Shard, report: Verification) -> None:
@@ -178,17 +205,12 @@ def _check_values(shard: Shard, report: Verification, block: int) -> None:
 
 
 def _check_checksum(path: Path, log_name: str, report: Verification) -> None:
-    manifest = path.parent / MANIFEST
-    if not manifest.exists():
-        return
-    try:
-        recorded = json.loads(manifest.read_text())["logs"].get(log_name, {}).get("sha256")
-    except (json.JSONDecodeError, KeyError, AttributeError):
-        report.problems.append(f"{manifest} is unreadable")
-        return
-    if recorded is None:
-        return
+    recorded = read_manifest(path.parent).get(log_name, {}).get("sha256")
+    if not isinstance(recorded, str):
+        return  # no manifest, no entry, or an unreadable manifest: the shard's own checksums decide
     actual = file_sha256(path)
-    report.checksum = "ok" if actual == recorded else "MISMATCH"
     if actual != recorded:
+        report.checksum = "MISMATCH"
         report.problems.append(f"SHA-256 {actual[:12]}… differs from the manifest's {recorded[:12]}…")
+    elif report.checksum == "not recorded":
+        report.checksum = "ok"

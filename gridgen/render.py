@@ -56,19 +56,33 @@ def render_frame(shard_path: str | Path, out: str | Path, frame: int = -1, scale
         image = frame_image(
             shard.masses(k, k + 1)[0], _frame_boxes(shard.boxes, k), shard.config.grid.resolution_m, scale
         )
+    out = _output(out, "--render", (".png",))
+    try:
+        image.save(out, format="PNG")
+    except OSError as exc:
+        raise GridgenError(f"--render {out}: cannot write the picture: {exc.strerror or exc}") from None
+    return out
+
+
+def _output(out: str | Path, option: str, suffixes: tuple[str, ...]) -> Path:
+    """An output path for a picture: not a directory, its folder created (one-line errors otherwise)."""
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    image.save(out)
+    if out.is_dir():
+        ending = " or ".join(suffixes)
+        raise GridgenError(f"{option} {out}: is a directory; give a file name ending in {ending}")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise GridgenError(f"{option} {out}: cannot create its folder: {exc.strerror or exc}") from None
     return out
 
 
 def render_animation(shard_path: str | Path, out: str | Path, fps: float = 10.0, scale: int = 2) -> Path:
     """Write every frame of a shard as an animated GIF, or MP4 (needs the ``video`` extra)."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = _output(out, "--animate", (".gif", ".mp4"))
     suffix = out.suffix.lower()
     if suffix not in (".gif", ".mp4"):
-        raise GridgenError(f"{out}: animations are written as .gif or .mp4")
+        raise GridgenError(f"--animate {out}: animations are written as .gif or .mp4")
     with Shard(shard_path) as shard:
         res = shard.config.grid.resolution_m
         boxes = shard.boxes  # read once, not once per frame
@@ -76,11 +90,16 @@ def render_animation(shard_path: str | Path, out: str | Path, fps: float = 10.0,
             frame_image(shard.masses(k, k + 1)[0], _frame_boxes(boxes, k), res, scale)
             for k in range(len(shard))
         )
-        if suffix == ".gif":
-            first = next(frames)
-            first.save(out, save_all=True, append_images=list(frames), duration=int(1000 / fps), loop=0)
-        else:
-            _write_mp4(frames, out, fps)
+        try:
+            if suffix == ".gif":
+                first = next(frames, None)
+                if first is None:
+                    raise GridgenError(f"{shard_path}: the shard has no frames to animate")
+                first.save(out, save_all=True, append_images=list(frames), duration=int(1000 / fps), loop=0)
+            else:
+                _write_mp4(frames, out, fps)
+        except PermissionError as exc:
+            raise GridgenError(f"--animate {out}: cannot write: {exc.strerror or exc}") from None
     return out
 
 

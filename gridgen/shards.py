@@ -1,4 +1,4 @@
-"""HDF5 sequence shards, format v1: one file per log, written under a temporary name, renamed when complete.
+"""HDF5 sequence shards, format v2: one file per log, written under a temporary name, renamed when complete.
 
 Layout (documented for users in ``data/README.md``):
 
@@ -11,11 +11,23 @@ Layout (documented for users in ``data/README.md``):
 - optional ``measurements`` uint8 (N, H, W): the sweep's labels (0 unknown, 1 occupied, 2 free, 3 ego);
 - optional ``boxes``: table (frame, track_id, category, x, y, length, width, yaw, speed_mps, moving) in the
   grid frame of its frame.
+
+Format v2 (this writer) adds integrity that needs no manifest: every dataset is chunked with HDF5's
+per-chunk Fletcher-32 checksum, and carries a ``sha256`` attribute, the SHA-256 of its contents (C order,
+little-endian), which :func:`check_integrity` recomputes. v1 shards (no checksums) are still read.
+
+The file is written through a guarded file object (h5py's ``fileobj`` driver): a failed write (disk full,
+file-size limit) is recorded instead of being handed to HDF5, whose state after a failed write can crash
+the process on close, and surfaces as one :class:`ShardError` naming the shard, with the partial file
+removed.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import errno
+import hashlib
 import os
 from collections.abc import Iterator
 from pathlib import Path
@@ -28,7 +40,11 @@ from gridgen.config import GridConfig
 from gridgen.errors import ShardError
 
 FORMAT = "gridgen-shard"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+DIGEST_ATTR = "sha256"
+CHECKED_DATASETS = ("masses", "timestamps_ns", "poses", "measurements", "boxes")
+NO_SPACE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 PARTIAL_SUFFIX = ".partial"
 
 SHARD_BOX_DTYPE = np.dtype(
@@ -83,11 +99,85 @@ def partial_path(path: Path) -> Path:
     return path.with_name(f".{path.name}{PARTIAL_SUFFIX}")
 
 
+class _GuardedFile:
+    """The file h5py writes a shard through: a failed write is recorded, never returned to HDF5.
+
+    After the first failure later writes are dropped (reported as done) so that HDF5 keeps a consistent
+    state and can be closed; :class:`ShardWriter` checks :attr:`error` after every block and on close.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._fh = open(path, "w+b", buffering=0)  # noqa: SIM115 - closed by ShardWriter
+        self.error: OSError | None = None
+
+    def readinto(self, buffer: Any) -> int:
+        return self._fh.readinto(buffer) or 0
+
+    def read(self, size: int = -1) -> bytes:
+        return self._fh.read(size) or b""
+
+    def write(self, data: Any) -> int:
+        view = memoryview(data).cast("B")
+        if self.error is None:
+            done = 0
+            try:
+                while done < len(view):
+                    written = self._fh.write(view[done:])
+                    if not written:
+                        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+                    done += written
+            except OSError as exc:
+                self.error = exc
+                self._fh.seek(self._fh.tell() - done + len(view))  # keep the position HDF5 expects
+        else:
+            self._fh.seek(len(view), os.SEEK_CUR)
+        return len(view)
+
+    def seek(self, offset: int, whence: int = os.SEEK_SET) -> int:
+        return self._fh.seek(offset, whence)
+
+    def tell(self) -> int:
+        return self._fh.tell()
+
+    def truncate(self, size: int | None = None) -> int:
+        if self.error is not None:
+            return self._fh.tell() if size is None else size
+        try:
+            return self._fh.truncate(size)
+        except OSError as exc:
+            self.error = exc
+            return self._fh.tell() if size is None else size
+
+    def flush(self) -> None:
+        pass  # unbuffered
+
+    def sync(self) -> None:
+        """fsync the file (a failure is recorded like a failed write)."""
+        if self.error is None:
+            try:
+                os.fsync(self._fh.fileno())
+            except OSError as exc:
+                self.error = exc
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+def write_failure(path: Path, exc: OSError) -> ShardError:
+    """A failed write as one line naming the file; a full disk (or file-size limit) says "no space left"."""
+    reason = exc.strerror or str(exc)
+    if exc.errno in NO_SPACE_ERRNOS:
+        return ShardError(f"{path}: no space left to write the shard ({reason}); partial file removed")
+    return ShardError(f"{path}: cannot write the shard ({reason}); partial file removed")
+
+
 class ShardWriter:
     """Streams grids into a shard; only a complete shard ever carries its final name.
 
     Use as a context manager: on a clean exit the file is flushed, fsynced and renamed; on an exception the
-    temporary file is removed. Frames are buffered in blocks so memory stays flat in log length.
+    temporary file is removed. Frames are buffered in blocks so memory stays flat in log length. A write
+    that fails (disk full) raises :class:`ShardError` naming the shard, with the temporary file removed.
     """
 
     def __init__(
@@ -116,9 +206,21 @@ class ShardWriter:
         self._buf_t = np.empty(block, dtype=np.int64)
         self._buf_pose = np.empty((block, 4, 4), dtype=np.float64)
         self._fill = 0
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = h5py.File(self._tmp, "w")
-        self._init_file(log_name, source_format, source_path, attrs or {}, compression_level)
+        self._digests = {name: hashlib.sha256() for name in CHECKED_DATASETS}
+        self._raw: _GuardedFile | None = None
+        self._file: h5py.File | None = None
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._raw = _GuardedFile(self._tmp)
+            self._file = h5py.File(self._raw, "w")
+            self._init_file(log_name, source_format, source_path, attrs or {}, compression_level)
+            self._check_writes()
+        except OSError as exc:
+            self.abort()
+            raise write_failure(self.path, exc) from None
+        except BaseException:
+            self.abort()
+            raise
 
     def _init_file(
         self, log_name: str, source_format: str, source_path: str, attrs: dict[str, Any], level: int
@@ -145,16 +247,25 @@ class ShardWriter:
         )
         for key, value in attrs.items():
             f.attrs[key] = value
-        gz = {"compression": "gzip", "compression_opts": level}
+        gz = {"compression": "gzip", "compression_opts": level, "fletcher32": True}
         f.create_dataset(
             "masses", (0, 2, h, w), maxshape=(None, 2, h, w), dtype=np.uint8, chunks=(1, 2, h, w), **gz
         )
-        f.create_dataset("timestamps_ns", (0,), maxshape=(None,), dtype=np.int64, chunks=(1024,))
-        f.create_dataset("poses", (0, 4, 4), maxshape=(None, 4, 4), dtype=np.float64, chunks=(256, 4, 4))
+        f.create_dataset(
+            "timestamps_ns", (0,), maxshape=(None,), dtype=np.int64, chunks=(1024,), fletcher32=True
+        )
+        f.create_dataset(
+            "poses", (0, 4, 4), maxshape=(None, 4, 4), dtype=np.float64, chunks=(256, 4, 4), fletcher32=True
+        )
         if self.store_measurements:
             f.create_dataset(
                 "measurements", (0, h, w), maxshape=(None, h, w), dtype=np.uint8, chunks=(1, h, w), **gz
             )
+
+    def _check_writes(self) -> None:
+        """Raise the first write failure (disk full) that the guarded file recorded."""
+        if self._raw is not None and self._raw.error is not None:
+            raise self._raw.error
 
     def __len__(self) -> int:
         return self._n + self._fill
@@ -185,7 +296,17 @@ class ShardWriter:
             self._boxes.append(table)
         self._fill += 1
         if self._fill == self._block:
-            self._flush()
+            self._guarded(self._flush)
+
+    def _guarded(self, action: Any) -> Any:
+        """Run a write step; a failed write becomes a ShardError (the caller's exit then aborts)."""
+        try:
+            result = action()
+            self._check_writes()
+        except OSError as exc:
+            first = self._raw.error if self._raw is not None and self._raw.error is not None else exc
+            raise write_failure(self.path, first) from None
+        return result
 
     def _flush(self) -> None:
         if not self._fill:
@@ -197,28 +318,46 @@ class ShardWriter:
             ds = f[name]
             ds.resize(n + k, axis=0)
             ds[n : n + k] = buf[:k]
+            self._digests[name].update(_le_bytes(buf[:k]))
         self._n += k
         self._fill = 0
 
     def close(self) -> Path:
-        """Finish the shard: write the box table, flush, fsync and rename to the final name."""
-        self._flush()
-        f = self._file
-        boxes = np.concatenate(self._boxes) if self._boxes else np.zeros(0, dtype=SHARD_BOX_DTYPE)
-        f.create_dataset("boxes", data=boxes, maxshape=(None,), chunks=True if len(boxes) else None)
-        f.attrs["n_frames"] = self._n
-        f.flush()
-        f.close()
-        with open(self._tmp, "rb") as fh:
-            os.fsync(fh.fileno())
+        """Finish the shard: write the box table and digests, flush, fsync and rename to the final name."""
+        self._guarded(self._finish)
         os.replace(self._tmp, self.path)
         return self.path
 
+    def _finish(self) -> None:
+        self._flush()
+        f = self._file
+        boxes = np.concatenate(self._boxes) if self._boxes else np.zeros(0, dtype=SHARD_BOX_DTYPE)
+        chunk = (max(1, min(len(boxes), 1024)),)
+        f.create_dataset("boxes", data=boxes, maxshape=(None,), chunks=chunk, fletcher32=True)
+        self._digests["boxes"].update(_le_bytes(boxes))
+        for name in CHECKED_DATASETS:
+            if name in f:
+                f[name].attrs[DIGEST_ATTR] = self._digests[name].hexdigest()
+        f.attrs["n_frames"] = self._n
+        f.flush()
+        self._check_writes()
+        f.close()
+        self._file = None
+        self._raw.sync()
+        self._check_writes()
+        self._raw.close()
+        self._raw = None
+
     def abort(self) -> None:
-        """Drop the unfinished shard."""
+        """Drop the unfinished shard (never raises for a file HDF5 could not finish writing)."""
         try:
-            self._file.close()
+            if self._file is not None:
+                with contextlib.suppress(Exception):  # the file is being thrown away
+                    self._file.close()
+            if self._raw is not None:
+                self._raw.close()
         finally:
+            self._file = self._raw = None
             self._tmp.unlink(missing_ok=True)
 
     def __enter__(self) -> ShardWriter:
@@ -226,9 +365,18 @@ class ShardWriter:
 
     def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
         if exc_type is None:
-            self.close()
+            try:
+                self.close()
+            except BaseException:
+                self.abort()
+                raise
         else:
             self.abort()
+
+
+def _le_bytes(array: np.ndarray) -> bytes:
+    """The bytes a dataset digest covers: C order, little-endian."""
+    return np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<")).tobytes()
 
 
 class Shard:
@@ -237,12 +385,17 @@ class Shard:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self._file: h5py.File | None = None
-        with h5py.File(self.path, "r") as f:
-            self.attrs = {k: _plain(v) for k, v in f.attrs.items()}
-            check_attrs(self.path, self.attrs)
-            if "masses" not in f:
-                raise ShardError(f"{self.path}: no 'masses' dataset")
-            self._len = int(f["masses"].shape[0])
+        if self.path.is_dir():
+            raise ShardError(f"{self.path}: is a directory, not a shard")
+        try:
+            with h5py.File(self.path, "r") as f:
+                self.attrs = {k: _plain(v) for k, v in f.attrs.items()}
+                check_attrs(self.path, self.attrs)
+                if "masses" not in f or not isinstance(f["masses"], h5py.Dataset) or not f["masses"].shape:
+                    raise ShardError(f"{self.path}: no 'masses' dataset")
+                self._len = int(f["masses"].shape[0])
+        except OSError as exc:
+            raise ShardError(f"{self.path}: cannot read as a shard: {_open_reason(exc)}") from None
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
@@ -315,11 +468,95 @@ def check_attrs(path: Path, attrs: dict[str, Any]) -> None:
     """Refuse a file that is not a gridgen shard of a supported version, naming what is wrong."""
     if attrs.get("format") != FORMAT:
         raise ShardError(f"{path}: not a gridgen shard (format attribute is {attrs.get('format')!r})")
-    if int(attrs.get("format_version", -1)) != FORMAT_VERSION:
-        raise ShardError(f"{path}: shard format version {attrs.get('format_version')} is not supported")
+    version = attrs.get("format_version")
+    if isinstance(version, bool) or not isinstance(version, int) or version not in READABLE_VERSIONS:
+        raise ShardError(
+            f"{path}: shard format version {version!r} is not supported "
+            f"(this gridgen reads versions {', '.join(map(str, READABLE_VERSIONS))})"
+        )
     missing = [k for k in REQUIRED_ATTRS if k not in attrs]
     if missing:
         raise ShardError(f"{path}: missing attributes {', '.join(missing)}")
+    wrong = [
+        f"{key}={attrs[key]!r}"
+        for key, kind in _ATTR_TYPES.items()
+        if key in attrs and (isinstance(attrs[key], bool) or not isinstance(attrs[key], kind))
+    ]
+    if wrong:
+        raise ShardError(f"{path}: attributes of the wrong type: {', '.join(wrong)}")
+
+
+_ATTR_TYPES: dict[str, type | tuple[type, ...]] = {
+    "log_name": str,
+    "source_format": str,
+    "source_path": str,
+    "grid_size": int,
+    "resolution_m": (int, float),
+    "frame_mode": str,
+    "config": str,
+    "gridgen_version": str,
+    "created_utc": str,
+    "n_frames": int,
+}
+
+
+def check_integrity(path: str | Path, block: int = 64) -> list[str] | None:
+    """Problems found by recomputing each dataset's SHA-256 (reading also checks every chunk's Fletcher-32).
+
+    Returns None for a v1 shard, which carries no digests; an empty list means every dataset is intact.
+    """
+    path = Path(path)
+    problems: list[str] = []
+    try:
+        with h5py.File(path, "r") as f:
+            if _plain(f.attrs.get("format_version")) == 1:
+                return None
+            for name in CHECKED_DATASETS:
+                if name not in f:
+                    if name in ("masses", "timestamps_ns", "poses"):
+                        problems.append(f"dataset {name!r} is missing")
+                    continue
+                ds = f[name]
+                recorded = _plain(ds.attrs.get(DIGEST_ATTR))
+                if not isinstance(recorded, str):
+                    problems.append(f"dataset {name!r} has no {DIGEST_ATTR} digest")
+                    continue
+                try:
+                    actual = _dataset_sha256(ds, block)
+                except OSError as exc:
+                    problems.append(f"dataset {name!r} cannot be read (damaged chunk?): {_h5_reason(exc)}")
+                    continue
+                if actual != recorded:
+                    problems.append(
+                        f"dataset {name!r}: SHA-256 {actual[:12]}… differs from the recorded {recorded[:12]}…"
+                    )
+    except OSError as exc:
+        return [f"cannot read the file: {_h5_reason(exc)}"]
+    return problems
+
+
+def _open_reason(exc: OSError) -> str:
+    """Why h5py could not open a file, in words (not an HDF5 file, truncated, unreadable)."""
+    text = _h5_reason(exc)
+    if "file signature not found" in text:
+        return "not an HDF5 file"
+    if "truncated file" in text:
+        return "the HDF5 file is truncated"
+    return exc.strerror or text
+
+
+def _dataset_sha256(ds: h5py.Dataset, block: int) -> str:
+    digest = hashlib.sha256()
+    n = ds.shape[0] if ds.shape else 0
+    for start in range(0, n, block):
+        digest.update(_le_bytes(ds[start : start + block]))
+    return digest.hexdigest()
+
+
+def _h5_reason(exc: BaseException) -> str:
+    """The first line of an HDF5 error, without its long diagnostic tail."""
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return text.split(" (file read failed")[0]
 
 
 def find_shards(root: str | Path) -> list[Path]:

@@ -1,4 +1,4 @@
-"""Shard format v1: layout, quantisation, atomic completion, lazy and picklable reading."""
+"""Shard format v2: layout, quantisation, atomic completion, lazy and picklable reading."""
 
 from __future__ import annotations
 
@@ -50,7 +50,7 @@ def _write(path, n=5, boxes=True, store_measurements=False):
 def test_layout_and_attributes(tmp_path):
     path = _write(tmp_path / "log.h5", store_measurements=True)
     with h5py.File(path) as f:
-        assert f.attrs["format"] == "gridgen-shard" and f.attrs["format_version"] == 1
+        assert f.attrs["format"] == "gridgen-shard" and f.attrs["format_version"] == 2
         for key in (
             "log_name",
             "source_format",
@@ -68,6 +68,8 @@ def test_layout_and_attributes(tmp_path):
         assert f["timestamps_ns"][:].tolist() == [1000, 1001, 1002, 1003, 1004]
         assert f["poses"].shape == (5, 4, 4) and f["measurements"].shape == (5, 16, 16)
         assert f["boxes"].dtype == SHARD_BOX_DTYPE and f["boxes"]["frame"].tolist() == [0, 1, 2, 3, 4]
+        for name in ("masses", "timestamps_ns", "poses", "measurements", "boxes"):
+            assert f[name].fletcher32 and len(f[name].attrs["sha256"]) == 64
     shard = Shard(path)
     assert shard.config == CONFIG and len(shard) == 5
     assert shard.measurements(2, 3)[0].max() == 2

@@ -8,10 +8,64 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
+import numpy as np
+
 from gridgen.errors import FrameError
 from gridgen.frame import Frame
 
 POSE_MODES = ("auto", "identity", "lidar-odometry")
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+MAX_TRANSLATION_M = 1e8  # 100,000 km: far beyond any map, still exact in whole grid cells
+ROTATION_TOLERANCE = 1e-2
+
+
+def check_time_ns(t_ns: object, path: object, index: int | None) -> int:
+    """A sweep time as an int within int64 nanoseconds (years 1677-2262); FrameError naming it otherwise."""
+    try:
+        value = int(t_ns)  # type: ignore[call-overload]
+    except (TypeError, ValueError, OverflowError):
+        raise FrameError(path, f"timestamp {t_ns!r} is not a number of nanoseconds", frame=index) from None
+    if not INT64_MIN <= value <= INT64_MAX:
+        raise FrameError(
+            path,
+            f"timestamp {value} ns is outside the int64 nanosecond range (about years 1677-2262)",
+            frame=index,
+        )
+    return value
+
+
+def pose_problem(pose: object) -> str | None:
+    """What makes a sensor pose unusable (not 4×4, NaN/Inf, translation beyond 1e8 m, not a rotation)."""
+    try:
+        matrix = np.asarray(pose, dtype=np.float64)
+    except (TypeError, ValueError):
+        return "pose is not a 4x4 matrix of numbers"
+    if matrix.shape != (4, 4):
+        return f"pose has shape {matrix.shape}, expected (4, 4)"
+    if not np.isfinite(matrix).all():
+        return "pose contains NaN or Inf"
+    reach = float(np.abs(matrix[:3, 3]).max())
+    if reach > MAX_TRANSLATION_M:
+        return f"pose translation {reach:.3g} m is out of range (at most {MAX_TRANSLATION_M:.0e} m)"
+    rot = matrix[:3, :3]
+    error = float(np.abs(rot @ rot.T - np.eye(3)).max())
+    if error > ROTATION_TOLERANCE or not np.allclose(matrix[3], (0.0, 0.0, 0.0, 1.0)):
+        return f"pose is not a rigid transform (rotation off orthonormal by {error:.3g})"
+    return None
+
+
+def rigid_transform_problem(matrix: np.ndarray) -> str | None:
+    """What makes a calibration transform unusable (NaN/Inf, singular or not a rotation); None if fine."""
+    if not np.isfinite(matrix).all():
+        return "contains NaN or Inf"
+    rot = matrix[:3, :3]
+    det = float(np.linalg.det(rot))
+    if abs(det) < 1e-6:
+        return "its rotation is singular (determinant 0)"
+    error = float(np.abs(rot @ rot.T - np.eye(3)).max())
+    if error > ROTATION_TOLERANCE:
+        return f"its rotation is not orthonormal (R·Rᵀ differs from I by {error:.3g})"
+    return None
 
 
 @dataclass(frozen=True)
@@ -107,7 +161,21 @@ class LogSource(ABC):
             from gridgen.odometry import estimate_poses
 
             frames = estimate_poses(frames, on_error=on_error)
-        return frames
+        return self._checked(frames, on_error)
+
+    def _checked(self, frames: Iterator[Frame], on_error: OnError) -> Iterator[Frame]:
+        """Every reader's sweeps pass one value check: time in int64 ns, a usable pose (else a FrameError)."""
+        for frame in frames:
+            where = frame.source or self.path
+            try:
+                frame.t_ns = check_time_ns(frame.t_ns, where, frame.index)
+                problem = pose_problem(frame.sensor_pose)
+                if problem is not None:
+                    raise FrameError(where, problem, frame=frame.index)
+            except FrameError as err:
+                on_error(err)
+                continue
+            yield frame
 
     def identity(self) -> dict[str, object]:
         """What identifies this log's content for resumption: path, sizes and modification times."""

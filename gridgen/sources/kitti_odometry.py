@@ -15,7 +15,14 @@ import numpy as np
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
 from gridgen.sources import register_source
-from gridgen.sources.base import LogSource, OnError, identity_with_file, raise_error
+from gridgen.sources.base import (
+    LogSource,
+    OnError,
+    check_time_ns,
+    identity_with_file,
+    raise_error,
+    rigid_transform_problem,
+)
 from gridgen.sources.points import read_velodyne_bin
 
 
@@ -59,9 +66,13 @@ def read_calib_tr(path: Path) -> np.ndarray:
         key, _, rest = line.partition(":")
         if key.strip() == "Tr":
             try:
-                return parse_pose_line(rest)
+                tr = parse_pose_line(rest)
             except ValueError as exc:
                 raise ReaderError(path, f"bad Tr line: {exc}") from None
+            problem = rigid_transform_problem(tr)
+            if problem is not None:
+                raise ReaderError(path, f"the Tr calibration (velodyne to camera 0) {problem}")
+            return tr
     raise ReaderError(path, "no 'Tr:' (velodyne to camera 0) line")
 
 
@@ -146,7 +157,7 @@ class KittiOdometrySource(LogSource):
             raise ReaderError(
                 pose_path,
                 "no ground-truth poses for this sequence (only sequences 00-10 have them); "
-                "use poses='identity' or poses='lidar-odometry'",
+                "pass --pose-file, or --poses identity or --poses lidar-odometry",
             )
         tr = read_calib_tr(self.path / "calib.txt")
         return [p if isinstance(p, str) else velodyne_poses(p, tr) for p in read_pose_file(pose_path)]
@@ -158,7 +169,7 @@ class KittiOdometrySource(LogSource):
             return read_times(times_path)
         if not self.options.allow_nominal_time:
             raise ReaderError(
-                times_path, "no timestamps; pass allow_nominal_time to number sweeps at a nominal rate"
+                times_path, "no timestamps; pass --nominal-rate HZ to number sweeps at a fixed rate"
             )
         return [i / self.options.nominal_rate_hz for i in range(count)]
 
@@ -193,7 +204,7 @@ class KittiOdometrySource(LogSource):
         value = times[index]
         if isinstance(value, str):
             raise FrameError(sweep, value, frame=index)
-        t_ns = round(value * 1e9)
+        t_ns = check_time_ns(round(value * 1e9), sweep, index)
         if last_t_ns is not None and t_ns <= last_t_ns:
             raise FrameError(
                 sweep, f"timestamp {value:.6f} s does not increase (previous sweep later)", frame=index

@@ -18,7 +18,14 @@ import numpy as np
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import BOX_DTYPE, Frame, empty_boxes, is_moving
 from gridgen.sources import register_source
-from gridgen.sources.base import LogSource, OnError, identity_with_file, raise_error
+from gridgen.sources.base import (
+    LogSource,
+    OnError,
+    check_time_ns,
+    identity_with_file,
+    raise_error,
+    rigid_transform_problem,
+)
 from gridgen.sources.kitti_tracklets import Tracklet, read_tracklets
 from gridgen.sources.points import read_velodyne_bin
 
@@ -62,6 +69,9 @@ def imu_to_velo(calib_path: Path) -> np.ndarray:
     transform = np.eye(4)
     transform[:3, :3] = calib["R"].reshape(3, 3)
     transform[:3, 3] = calib["T"]
+    problem = rigid_transform_problem(transform)
+    if problem is not None:
+        raise ReaderError(calib_path, f"the IMU-to-velodyne calibration (R, T) {problem}")
     return transform
 
 
@@ -96,6 +106,11 @@ def read_oxts_fields(path: Path, index: int) -> np.ndarray:
         raise FrameError(path, f"unparsable OXTS line: {exc}", index) from None
     if fields.size != N_OXTS_FIELDS or not np.isfinite(fields[:6]).all():
         raise FrameError(path, f"expected {N_OXTS_FIELDS} finite OXTS fields, got {fields.size}", index)
+    lat, lon = fields[0], fields[1]
+    if not -90.0 < lat < 90.0:
+        raise FrameError(path, f"latitude {lat:g} is outside (-90, 90): no Mercator position", index)
+    if not -180.0 <= lon <= 180.0:
+        raise FrameError(path, f"longitude {lon:g} is outside [-180, 180]", index)
     return fields
 
 
@@ -171,6 +186,7 @@ class KittiRawDrive(LogSource):
                 t_ns = times[frame_no]
                 if isinstance(t_ns, FrameError):
                     raise t_ns
+                t_ns = check_time_ns(t_ns, bin_path, index)
                 if last_t is not None and t_ns <= last_t:
                     raise FrameError(
                         bin_path, f"timestamp {t_ns} ns does not increase (previous {last_t})", index

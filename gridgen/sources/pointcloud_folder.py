@@ -21,7 +21,7 @@ import numpy as np
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
 from gridgen.sources import register_source
-from gridgen.sources.base import LogSource, OnError, identity_with_file, raise_error
+from gridgen.sources.base import LogSource, OnError, check_time_ns, identity_with_file, raise_error
 from gridgen.sources.kitti_odometry import read_pose_file, read_times
 from gridgen.sources.points import INTENSITY_NAMES, finite_points
 
@@ -426,7 +426,7 @@ class PointCloudFolderSource(LogSource):
             raise ReaderError(
                 self.path,
                 "no timestamps (no times.txt, file names are not timestamps); "
-                "pass allow_nominal_time to number sweeps at a nominal rate",
+                "pass --nominal-rate HZ to number sweeps at a fixed rate",
             )
         return [round(i * 1e9 / self.options.nominal_rate_hz) for i in range(len(sweeps))]
 
@@ -439,8 +439,8 @@ class PointCloudFolderSource(LogSource):
         if not pose_path.is_file():
             raise ReaderError(
                 pose_path,
-                "no pose file; pass pose_file (KITTI format), or use poses='identity' "
-                "or poses='lidar-odometry'",
+                "no pose file; pass --pose-file (KITTI format), or --poses identity "
+                "or --poses lidar-odometry",
             )
         return read_pose_file(pose_path)
 
@@ -460,7 +460,7 @@ class PointCloudFolderSource(LogSource):
                     )
                 if isinstance(times[index], str):
                     raise FrameError(sweep, times[index], frame=index)
-                t_ns = int(times[index])
+                t_ns = check_time_ns(times[index], sweep, index)
                 if last is not None and t_ns <= last:
                     raise FrameError(sweep, "timestamp does not increase", frame=index)
                 pose = np.eye(4)

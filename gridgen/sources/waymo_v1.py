@@ -22,7 +22,7 @@ import numpy as np
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame, empty_boxes
 from gridgen.sources import register_source
-from gridgen.sources.base import LogSource, OnError, raise_error
+from gridgen.sources.base import LogSource, OnError, check_time_ns, raise_error
 from gridgen.sources.tf import invert
 from gridgen.sources.waymo_v2 import (
     LASER_IDS,
@@ -515,7 +515,7 @@ class WaymoV1Source(LogSource):
             else empty_boxes()
         )
         return Frame(
-            t_ns=record.timestamp_micros * 1000,
+            t_ns=check_time_ns(int(record.timestamp_micros) * 1000, self.path, index),
             points=points if keep.all() else points[keep],
             sensor_pose=pose,
             boxes=boxes,

@@ -26,7 +26,7 @@ import pyarrow.parquet as pq
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame, empty_boxes, is_moving
 from gridgen.sources import register_source
-from gridgen.sources.base import LogSource, OnError, raise_error
+from gridgen.sources.base import LogSource, OnError, check_time_ns, raise_error
 from gridgen.sources.tf import invert
 
 LASER_NAMES = {1: "TOP", 2: "FRONT", 3: "SIDE_LEFT", 4: "SIDE_RIGHT", 5: "REAR"}
@@ -366,7 +366,7 @@ class WaymoV2Source(LogSource):
         pose_path = self.component("vehicle_pose")
         if self.options.poses == "auto" and not pose_path.is_file():
             raise ReaderError(
-                pose_path, "no vehicle_pose component; use poses='identity' or poses='lidar-odometry'"
+                pose_path, "no vehicle_pose component; pass --poses identity or --poses lidar-odometry"
             )
         # the frame poses also serve to undo the TOP lidar's rolling shutter, whatever the pose mode
         vehicle_poses = read_vehicle_poses(pose_path) if pose_path.is_file() else {}
@@ -508,7 +508,7 @@ class _SegmentReading:
             boxes = boxes_to_sensor(*self.boxes[t_us], sensor_from_vehicle=self.sensor_from_vehicle)
         pose = frame_pose @ self.vehicle_from_sensor if self.use_poses else np.eye(4)
         return Frame(
-            t_ns=t_us * 1000,
+            t_ns=check_time_ns(int(t_us) * 1000, self.path, frame_index),
             points=points if keep.all() else points[keep],
             sensor_pose=pose,
             boxes=boxes,
