@@ -19,8 +19,8 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 FRAME_MODES = ("vehicle", "world")
-GROUND_METHODS = ("mrf", "band", "ransac")
-FREE_SPACE_METHODS = ("ray", "reference")
+GROUND_METHODS = ("mrf", "band", "ransac", "mrf_reference")
+FREE_SPACE_METHODS = ("ray", "reference", "reference_samples")
 
 
 class ConfigError(ValueError):
@@ -29,16 +29,27 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class GridSection:
-    """Grid geometry: square grid of ``size`` × ``size`` cells centred on the sensor."""
+    """Grid geometry: square grid of ``size`` × ``size`` cells centred on an anchor point of the vehicle.
+
+    The anchor is (``anchor_x_m``, ``anchor_y_m``) in the sensor frame (default: the sensor itself);
+    it lies on the corner shared by the four middle cells, or with ``anchor_on_cell_centre`` on the
+    centre of cell (size/2, size/2). In ``world`` mode it is the anchor that snaps to whole cells.
+    """
 
     size: int = 128
     resolution_m: float = 1.0 / 3.0
     frame_mode: str = "vehicle"
+    anchor_x_m: float = 0.0
+    anchor_y_m: float = 0.0
+    anchor_on_cell_centre: bool = False
 
     def validate(self) -> None:
         _require(self.size >= 8 and self.size % 2 == 0, "grid.size", "must be an even integer >= 8")
         _require(0.0 < self.resolution_m <= 10.0, "grid.resolution_m", "must be in (0, 10]")
         _require(self.frame_mode in FRAME_MODES, "grid.frame_mode", f"must be one of {FRAME_MODES}")
+        reach = self.size * self.resolution_m / 2
+        _require(abs(self.anchor_x_m) <= reach, "grid.anchor_x_m", "must lie inside the grid")
+        _require(abs(self.anchor_y_m) <= reach, "grid.anchor_y_m", "must lie inside the grid")
 
 
 @dataclass(frozen=True)
@@ -68,32 +79,51 @@ class GroundSection:
 
 @dataclass(frozen=True)
 class EgoSection:
-    """The ego vehicle's box in the sensor frame: its returns are dropped, its cells may be marked."""
+    """The ego vehicle in the sensor frame: returns in its box are dropped, its footprint cells marked.
+
+    The footprint (cells whose centre lies in the closed footprint box) is the same box by default;
+    the reference marks a smaller one (docs/reference-grid.md).
+    """
 
     box_x_min_m: float = -1.51
     box_x_max_m: float = 2.75
     box_half_width_m: float = 1.5
     min_range_m: float = 0.8
     footprint: bool = True
+    footprint_x_min_m: float = -1.51
+    footprint_x_max_m: float = 2.75
+    footprint_half_width_m: float = 1.5
 
     def validate(self) -> None:
         _require(self.box_x_min_m < self.box_x_max_m, "ego.box_x_min_m", "must be < ego.box_x_max_m")
         _require(self.box_half_width_m >= 0, "ego.box_half_width_m", "must be >= 0")
         _require(self.min_range_m >= 0, "ego.min_range_m", "must be >= 0")
+        _require(
+            self.footprint_x_min_m < self.footprint_x_max_m,
+            "ego.footprint_x_min_m",
+            "must be < ego.footprint_x_max_m",
+        )
+        _require(self.footprint_half_width_m >= 0, "ego.footprint_half_width_m", "must be >= 0")
 
 
 @dataclass(frozen=True)
 class FreeSpaceSection:
-    """How free space is proven: ``ray`` to every return, or the paper's ``reference`` boundary rays."""
+    """How free space is proven: ``ray`` to every return, or boundary rays.
+
+    ``reference``: ``reference_rays`` exact traversals to boundary cells; ``reference_samples``: the
+    reference code's ray to every boundary cell, sampled ``samples_per_cell`` times per cell along x.
+    """
 
     method: str = "ray"
     reference_rays: int = 508
+    samples_per_cell: int = 100
 
     def validate(self) -> None:
         _require(
             self.method in FREE_SPACE_METHODS, "free_space.method", f"must be one of {FREE_SPACE_METHODS}"
         )
         _require(self.reference_rays >= 4, "free_space.reference_rays", "must be >= 4")
+        _require(self.samples_per_cell >= 1, "free_space.samples_per_cell", "must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -186,9 +216,13 @@ class GridConfig:
         return ((0.5 - half) * self.grid.resolution_m, (0.5 - half) * self.grid.resolution_m)
 
 
-def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> GridConfig:
-    """Read a TOML configuration (or the defaults when ``path`` is None) and apply overrides."""
-    config = GridConfig()
+def load_config(
+    path: str | Path | None = None, overrides: dict[str, Any] | None = None, preset: str | None = None
+) -> GridConfig:
+    """Start from a preset (the defaults when None), apply a TOML file's values, then overrides."""
+    from gridgen.presets import preset_config
+
+    config = preset_config(preset) if preset is not None else GridConfig()
     if path is not None:
         path = Path(path)
         try:
@@ -198,7 +232,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
         try:
-            config = GridConfig.from_dict(data)
+            config = _merge(config, data)
         except ConfigError as exc:
             raise ConfigError(f"{path}: {exc}") from exc
     if overrides:

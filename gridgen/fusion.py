@@ -32,21 +32,46 @@ def snapped_centre(sensor_pose: np.ndarray, resolution_m: float) -> tuple[int, i
     )
 
 
+def world_centre(sensor_pose: np.ndarray, config: GridConfig) -> tuple[int, int]:
+    """World-mode grid centre in whole cells: where the anchor (``grid.anchor_*``) lies in the world.
+
+    The lattice of centres is the one the anchor sits on under the identity pose (multiples of the
+    resolution from (anchor_x, anchor_y)), as the reference's lattice starts at its first GPS fix.
+    """
+    g = config.grid
+    if g.anchor_x_m == 0.0 and g.anchor_y_m == 0.0:
+        return snapped_centre(sensor_pose, g.resolution_m)
+    anchor = np.asarray(sensor_pose, dtype=np.float64) @ np.array([g.anchor_x_m, g.anchor_y_m, 0.0, 1.0])
+    pose = np.eye(4)
+    pose[:2, 3] = (anchor[0] - g.anchor_x_m, anchor[1] - g.anchor_y_m)
+    return snapped_centre(pose, g.resolution_m)
+
+
 def grid_geometry(sensor_pose: np.ndarray, config: GridConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(grid_pose, grid_from_sensor): the grid frame in the world, and sensor → grid (4×4 each)."""
+    """(grid_pose, grid_from_sensor): the grid frame in the world, and sensor → grid (4×4 each).
+
+    The grid frame's origin is the corner shared by the four middle cells: the anchor, or half a cell
+    below and right of it with ``grid.anchor_on_cell_centre``.
+    """
     pose = np.asarray(sensor_pose, dtype=np.float64)
     if pose.shape != (4, 4):
         raise ValueError(f"sensor_pose must be 4x4, got {pose.shape}")
+    g = config.grid
+    half = g.resolution_m / 2 if g.anchor_on_cell_centre else 0.0
     grid_pose = np.eye(4)
-    if config.grid.frame_mode == "vehicle":
+    if g.frame_mode == "vehicle":
         yaw = sensor_heading(pose)
         c, s = math.cos(yaw), math.sin(yaw)
         grid_pose[:2, :2] = [[c, -s], [s, c]]
         grid_pose[:3, 3] = pose[:3, 3]
+        ox, oy = g.anchor_x_m - half, g.anchor_y_m - half
+        if ox != 0.0 or oy != 0.0:
+            grid_pose[0, 3] += c * ox - s * oy
+            grid_pose[1, 3] += s * ox + c * oy
     else:
-        res = config.grid.resolution_m
-        cx, cy = snapped_centre(pose, res)
-        grid_pose[:3, 3] = (cx * res, cy * res, pose[2, 3])
+        res = g.resolution_m
+        cx, cy = world_centre(pose, config)
+        grid_pose[:3, 3] = (cx * res + g.anchor_x_m - half, cy * res + g.anchor_y_m - half, pose[2, 3])
     grid_from_sensor = np.linalg.inv(grid_pose) @ pose
     return grid_pose, grid_from_sensor
 
@@ -186,13 +211,13 @@ class EvidentialGrid:
         self.t_ns = int(t_ns)
         self.grid_pose = grid_pose
         if self.config.grid.frame_mode == "world":
-            self._centre = snapped_centre(np.asarray(sensor_pose), self.config.grid.resolution_m)
+            self._centre = world_centre(np.asarray(sensor_pose), self.config)
         return self.m_o, self.m_f
 
     def _carry(self, grid_pose: np.ndarray, sensor_pose: np.ndarray, factor: float) -> None:
         res = self.config.grid.resolution_m
         if self.config.grid.frame_mode == "world":
-            cx, cy = snapped_centre(np.asarray(sensor_pose), res)
+            cx, cy = world_centre(np.asarray(sensor_pose), self.config)
             shift_and_age(
                 self.m_o,
                 self.m_f,

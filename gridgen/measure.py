@@ -14,6 +14,7 @@ import numpy as np
 
 from gridgen.config import GridConfig
 from gridgen.ground import GroundRemover, mrf_label_cells
+from gridgen.ground_reference import ReferenceGroundSelector
 from gridgen.raycast import (
     FRAC_BITS,
     MAX_GRID_CELLS,
@@ -22,12 +23,16 @@ from gridgen.raycast import (
     boundary_targets,
     free_space_ray,
     free_space_reference,
+    free_space_sampled,
     to_fixed,
 )
 
 UNKNOWN, OCCUPIED, FREE, EGO = 0, 1, 2, 3
 # Returns per chunk of select_and_bin: its per-return scratch (13 bytes each) stays in L1/L2.
 SELECT_CHUNK = 4096
+# Footprint cells whose centre lies this close outside the box still count (centres exactly on an
+# edge, as the reference's polygon test resolves them; see docs/reference-grid.md).
+FOOTPRINT_TOLERANCE_M = 1e-9
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -383,7 +388,10 @@ def ego_footprint(
     box_half_width: float,
     ego: np.ndarray,
 ) -> None:
-    """Cells whose centre lies in the ego box (sensor x/y, heading of the sensor in the grid frame)."""
+    """Cells whose centre lies in the closed ego box (sensor x/y, heading of the sensor in the grid frame).
+
+    A centre within FOOTPRINT_TOLERANCE_M of an edge counts as inside.
+    """
     h, w = ego.shape
     yaw = math.atan2(grid_from_sensor[1, 0], grid_from_sensor[0, 0])
     c = math.cos(yaw)
@@ -396,7 +404,8 @@ def ego_footprint(
             y = (j + 0.5 - w / 2.0) * resolution - ty
             sx = c * x + s * y
             sy = -s * x + c * y
-            ego[i, j] = box_x_min <= sx <= box_x_max and abs(sy) <= box_half_width
+            tol = FOOTPRINT_TOLERANCE_M
+            ego[i, j] = box_x_min - tol <= sx <= box_x_max + tol and abs(sy) <= box_half_width + tol
 
 
 @numba.njit(cache=True, nogil=True)
@@ -443,6 +452,9 @@ class MeasurementBuilder:
         if size > MAX_GRID_CELLS:
             raise ValueError(f"grid.size {size} exceeds the ray kernels' limit of {MAX_GRID_CELLS}")
         self.ground = GroundRemover(config.ground)
+        self.reference_ground = (
+            ReferenceGroundSelector(config) if config.ground.method == "mrf_reference" else None
+        )
         self.labels = np.zeros((size, size), dtype=np.uint8)
         self.m_o = np.zeros((size, size), dtype=np.float32)
         self.m_f = np.zeros((size, size), dtype=np.float32)
@@ -483,9 +495,52 @@ class MeasurementBuilder:
         self._reserve(points.shape[0])
         res = cfg.grid.resolution_m
         size = cfg.grid.size
+        if self.reference_ground is not None:
+            n = self.reference_ground(points, t, self.pu, self.pv, self.is_ground, self.occupied)
+        else:
+            n = self._select(points, t, cfg.ground.method == "mrf")
+        self.n_selected = n
+        su = np.int64(to_fixed(t[0, 3], res, size))
+        sv = np.int64(to_fixed(t[1, 3], res, size))
+        self.free[:, :] = 0
+        method = cfg.free_space.method
+        if method == "ray":
+            free_space_ray(su, sv, self.pu, self.pv, n, self.free, self._fan)
+        elif method == "reference":
+            free_space_reference(su, sv, self._targets, self.occupied, self.free)
+        else:
+            samples = cfg.free_space.samples_per_cell
+            free_space_sampled(t[0, 3], t[1, 3], res, samples, self.occupied, self.free)
+        if cfg.ego.footprint:
+            ego_footprint(
+                t,
+                res,
+                cfg.ego.footprint_x_min_m,
+                cfg.ego.footprint_x_max_m,
+                cfg.ego.footprint_half_width_m,
+                self.ego,
+            )
+        label_cells(
+            self.occupied,
+            self.free,
+            self.ego,
+            cfg.ego.footprint,
+            cfg.masses.occupied,
+            cfg.masses.free,
+            cfg.masses.ego,
+            self.labels,
+            self.m_o,
+            self.m_f,
+        )
+        return self.labels, self.m_o, self.m_f
+
+    def _select(self, points: np.ndarray, t: np.ndarray, mrf: bool) -> int:
+        """Crop, ego filter, ground flags and obstacle cells of the kernels' own ground methods."""
+        cfg = self.config
+        res = cfg.grid.resolution_m
+        size = cfg.grid.size
         g, e = cfg.ground, cfg.ego
         gr = self.ground
-        mrf = g.method == "mrf"
         n = select_and_bin(
             points,
             g.max_z_m,
@@ -528,31 +583,7 @@ class MeasurementBuilder:
         else:
             gr.classify(self.xyz, n, self.is_ground)
             rasterise_obstacles(self.pu, self.pv, self.is_ground, n, self.occupied)
-        self.n_selected = n
-        su = np.int64(to_fixed(t[0, 3], res, size))
-        sv = np.int64(to_fixed(t[1, 3], res, size))
-        self.free[:, :] = 0
-        if cfg.free_space.method == "ray":
-            free_space_ray(su, sv, self.pu, self.pv, n, self.free, self._fan)
-        else:
-            free_space_reference(su, sv, self._targets, self.occupied, self.free)
-        if cfg.ego.footprint:
-            ego_footprint(
-                t, res, cfg.ego.box_x_min_m, cfg.ego.box_x_max_m, cfg.ego.box_half_width_m, self.ego
-            )
-        label_cells(
-            self.occupied,
-            self.free,
-            self.ego,
-            cfg.ego.footprint,
-            cfg.masses.occupied,
-            cfg.masses.free,
-            cfg.masses.ego,
-            self.labels,
-            self.m_o,
-            self.m_f,
-        )
-        return self.labels, self.m_o, self.m_f
+        return n
 
 
 def _as_points(points: np.ndarray) -> np.ndarray:

@@ -247,3 +247,54 @@ def free_space_reference(
     """The paper's boundary rays: free up to the first occupied cell along each."""
     for r in range(targets.shape[0]):
         traverse_until_occupied(su, sv, targets[r, 0], targets[r, 1], occupied, free)
+
+
+@numba.njit(cache=True, nogil=True)
+def free_space_sampled(
+    sx: float, sy: float, resolution: float, samples_per_cell: int, occupied: np.ndarray, free: np.ndarray
+) -> None:
+    """The reference code's own boundary rays (``free_space.method = "reference_samples"``).
+
+    (sx, sy) is the sensor in grid-frame metres (cell i spans [(i − H/2)·res, (i + 1 − H/2)·res)).
+    One ray per boundary cell (4·(H − 1) of them), aimed at the cell's centre and sampled from the
+    sensor every res / samples_per_cell along x, the last sample falling short of the centre; each
+    sample's cell is free until the first sample in an occupied cell. A boundary cell whose centre
+    lies within one cell of the sensor's x gets a ray straight along its own row of cells instead,
+    outwards from the middle row (H/2 − 1 down to 0, or H/2 up to H − 1). Samples can skip the
+    corner of a cell a steep ray clips, which the exact traversal of ``free_space_reference`` never does.
+    """
+    h, w = free.shape
+    half_h = h / 2.0
+    half_w = w / 2.0
+    mid = w // 2
+    for ki in range(h):
+        for kj in range(w):
+            if ki != 0 and kj != 0 and ki != h - 1 and kj != w - 1:
+                continue
+            x = (ki + 0.5 - half_h) * resolution
+            y = (kj + 0.5 - half_w) * resolution
+            if abs(x - sx) < resolution:
+                if y < sy:
+                    for j in range(mid - 1, -1, -1):
+                        if occupied[ki, j]:
+                            break
+                        free[ki, j] = 1
+                else:
+                    for j in range(mid, w):
+                        if occupied[ki, j]:
+                            break
+                        free[ki, j] = 1
+                continue
+            step = resolution / samples_per_cell
+            if x < sx:
+                step = -step
+            count = int(math.ceil((x - sx) / step))
+            slope = (y - sy) / (x - sx)
+            for s in range(count):
+                px = sx + s * step
+                py = sy + slope * (px - sx)
+                i = int(math.floor(px / resolution + half_h))
+                j = int(math.floor(py / resolution + half_w))
+                if not (0 <= i < h and 0 <= j < w) or occupied[i, j]:
+                    break
+                free[i, j] = 1

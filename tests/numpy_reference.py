@@ -267,7 +267,12 @@ def ego_footprint(grid_from_sensor, resolution, shape, ego):
     x, y = np.meshgrid(x, y, indexing="ij")
     sx = c * x + s * y
     sy = -s * x + c * y
-    return (sx >= ego.box_x_min_m) & (sx <= ego.box_x_max_m) & (np.abs(sy) <= ego.box_half_width_m)
+    tol = 1e-9  # centres on an edge count as inside
+    return (
+        (sx >= ego.footprint_x_min_m - tol)
+        & (sx <= ego.footprint_x_max_m + tol)
+        & (np.abs(sy) <= ego.footprint_half_width_m + tol)
+    )
 
 
 def label_cells(occupied, free, ego, use_ego, masses):
@@ -284,10 +289,15 @@ def measurement_grid(points, config, grid_from_sensor=None):
     t = np.eye(4) if grid_from_sensor is None else np.asarray(grid_from_sensor, dtype=np.float64)
     size, res = config.grid.size, config.grid.resolution_m
     shape = (size, size)
-    xyz = select_points(points, config.ground, config.ego)
-    xyz = xyz[within_reach(xyz, t, res)]
     g = config.ground
-    if g.method == "mrf":
+    if g.method == "mrf_reference":
+        pu, pv, is_ground, occupied = select_mrf_reference(points, config, t)
+    else:
+        xyz = select_points(points, config.ground, config.ego)
+        xyz = xyz[within_reach(xyz, t, res)]
+    if g.method == "mrf_reference":
+        pass
+    elif g.method == "mrf":
         rings = int(math.ceil(g.max_xy_m / g.mrf_cell_m)) + 1
         is_ground = ground_mrf(xyz, g.mrf_cell_m, g.mrf_threshold_m, g.empty_ground_z_m, rings)
     elif g.method == "band":
@@ -297,16 +307,166 @@ def measurement_grid(points, config, grid_from_sensor=None):
         is_ground, _, _ = ground_ransac(
             xyz, g.ransac_iterations, g.ransac_threshold_m, g.ransac_seed, g.empty_ground_z_m
         )
-    pu, pv = project_points(xyz, t, res, size)
-    occupied = rasterise_obstacles(pu, pv, is_ground, shape)
+    if g.method != "mrf_reference":
+        pu, pv = project_points(xyz, t, res, size)
+        occupied = rasterise_obstacles(pu, pv, is_ground, shape)
     su = math.floor(t[0, 3] * (ONE / res) + (size / 2.0 * ONE + 0.5))
     sv = math.floor(t[1, 3] * (ONE / res) + (size / 2.0 * ONE + 0.5))
     if config.free_space.method == "ray":
         free = free_space_ray(su, sv, pu, pv, shape)
-    else:
+    elif config.free_space.method == "reference":
         free = free_space_reference(su, sv, occupied, config.free_space.reference_rays)
+    else:
+        free = free_space_sampled(t[0, 3], t[1, 3], res, config.free_space.samples_per_cell, occupied)
     ego = ego_footprint(t, res, shape, config.ego)
     return label_cells(occupied, free, ego, config.ego.footprint, config.masses)
+
+
+# --- the reference code's grid (preset "reference") ----------------------------------------
+
+
+def round_half_away(q):
+    """Python 2's round(): nearest integer, halves away from zero."""
+    a = abs(q)
+    f = math.floor(a)
+    r = f + 1 if a - f >= 0.5 else f
+    return r if q >= 0 else -r
+
+
+def ground_rows_quirk(cells, threshold_m, empty_ground_z, rings):
+    """The reference's ring labelling: ĥ = nan-max over whole rows of h_G named by the neighbours.
+
+    ``cells`` maps (a, b) labelling-grid indices to the z values binned there; returns the set of
+    ground cells. Literal: h_G starts NaN, every visit scans the named rows in full.
+    """
+    side = 2 * rings + 1
+    c = rings
+    h_g = np.full((side, side), np.nan)
+    zs = cells.get((c, c), [])
+    h_g[c, c] = max(zs) if zs else empty_ground_z
+    ground = set()
+    for r in range(1, rings + 1):
+        ring = [
+            (c + dx, c + dy)
+            for dx in range(-r, r + 1)
+            for dy in range(-r, r + 1)
+            if max(abs(dx), abs(dy)) == r
+        ]
+        for x, y in ring:
+            neighbours = [
+                (a, b)
+                for a in range(x - 1, x + 2)
+                for b in range(y - 1, y + 2)
+                if max(abs(a - c), abs(b - c)) == r - 1
+            ]
+            rows = h_g[np.asarray(neighbours).reshape(-1)]
+            h_hat = np.nanmax(rows) if np.any(~np.isnan(rows)) else np.nan
+            zs = cells.get((x, y), [])
+            if zs and max(zs) - min(zs) < threshold_m and max(zs) - h_hat < threshold_m:
+                ground.add((x, y))
+                h_g[x, y] = max(zs)
+            else:
+                h_g[x, y] = h_hat
+    return ground
+
+
+def select_mrf_reference(points, config, grid_from_sensor):
+    """gridgen.ground_reference.select_mrf_reference restated: (pu, pv, is_ground, occupied)."""
+    g, e = config.ground, config.ego
+    size, res = config.grid.size, config.grid.resolution_m
+    t = np.asarray(grid_from_sensor, dtype=np.float64)
+    p = np.asarray(points, dtype=np.float32).astype(np.float64)
+    rings = int(math.ceil(g.max_xy_m / g.mrf_cell_m))
+    cropped = []
+    cells = {}
+    for x, y, z in p[:, :3]:
+        if z <= g.max_z_m and abs(x) <= g.max_xy_m and abs(y) <= g.max_xy_m:
+            key = (round_half_away(x / g.mrf_cell_m) + rings, round_half_away(y / g.mrf_cell_m) + rings)
+            cells.setdefault(key, []).append(np.float64(np.float32(z)))
+            cropped.append((x, y, z, key))
+    ground = ground_rows_quirk(cells, g.mrf_threshold_m, g.empty_ground_z_m, rings)
+    pu, pv, flags = [], [], []
+    occupied = np.zeros((size, size), dtype=np.uint8)
+    reach = (1 << 14) * res
+    for x, y, z, key in cropped:
+        if key == (rings, rings):
+            continue
+        if e.box_x_min_m <= x <= e.box_x_max_m and abs(y) <= e.box_half_width_m:
+            continue
+        if x * x + y * y < e.min_range_m**2:
+            continue
+        gx = t[0, 0] * x + t[0, 1] * y + t[0, 2] * z + t[0, 3]
+        gy = t[1, 0] * x + t[1, 1] * y + t[1, 2] * z + t[1, 3]
+        if abs(gx) > reach or abs(gy) > reach:
+            continue
+        pu.append(math.floor(gx * (ONE / res) + (size / 2.0 * ONE + 0.5)))
+        pv.append(math.floor(gy * (ONE / res) + (size / 2.0 * ONE + 0.5)))
+        flags.append(key in ground)
+        if key not in ground:
+            i = math.floor(gx / res + size / 2.0)
+            j = math.floor(gy / res + size / 2.0)
+            if 0 <= i < size and 0 <= j < size:
+                occupied[i, j] = 1
+    return np.asarray(pu, dtype=np.int64), np.asarray(pv, dtype=np.int64), np.asarray(flags, bool), occupied
+
+
+def free_space_sampled(sx, sy, resolution, samples_per_cell, occupied):
+    """The reference code's boundary rays: samples every res/samples along x, free until occupied."""
+    h, w = occupied.shape
+    free = np.zeros((h, w), dtype=np.uint8)
+    for ki in range(h):
+        for kj in range(w):
+            if ki not in (0, h - 1) and kj not in (0, w - 1):
+                continue
+            x = (ki + 0.5 - h / 2.0) * resolution
+            y = (kj + 0.5 - w / 2.0) * resolution
+            if abs(x - sx) < resolution:
+                path = [(ki, j) for j in (range(w // 2 - 1, -1, -1) if y < sy else range(w // 2, w))]
+            else:
+                step = resolution / samples_per_cell * (1 if x > sx else -1)
+                path = []
+                for s in range(math.ceil((x - sx) / step)):
+                    px = sx + s * step
+                    py = sy + (y - sy) / (x - sx) * (px - sx)
+                    path.append(
+                        (math.floor(px / resolution + h / 2.0), math.floor(py / resolution + w / 2.0))
+                    )
+            for i, j in path:
+                if not (0 <= i < h and 0 <= j < w) or occupied[i, j]:
+                    break
+                free[i, j] = 1
+    return free
+
+
+def reference_fusion(labels_seq, centres, alpha=0.9, mass=0.95):
+    """The reference's KITTI update (EvidentialGrids script), restated: one (m_O, m_F) per sweep.
+
+    Labels become masses (occupied/free ``mass``, ego m_O = 1); the previous posterior moves by the
+    change of the whole-cell grid centre (``centres``: (i, j) per sweep) and cells that enter start
+    vacuous; aging is min(α·m_O, 1 − m_F), min(α·m_F, 1 − m_O); Dempster's rule runs on every cell.
+    """
+    out = []
+    prev_o = prev_f = None
+    for k, labels in enumerate(labels_seq):
+        h, w = labels.shape
+        z_o = np.where(labels == 1, mass, 0.0) + np.where(labels == 3, 1.0, 0.0)
+        z_f = np.where(labels == 2, mass, 0.0)
+        p_o = np.zeros((h, w))
+        p_f = np.zeros((h, w))
+        if k > 0:
+            di = centres[k][0] - centres[k - 1][0]
+            dj = centres[k][1] - centres[k - 1][1]
+            p_o = shift(prev_o, di, dj)
+            p_f = shift(prev_f, di, dj)
+        a_o = np.minimum(alpha * p_o, 1.0 - p_f)
+        a_f = np.minimum(alpha * p_f, 1.0 - p_o)
+        a_t = 1.0 - a_o - a_f
+        z_t = 1.0 - z_o - z_f
+        conflict = a_f * z_o + a_o * z_f
+        prev_o = (a_o * z_t + a_t * z_o + a_o * z_o) / (1.0 - conflict)
+        prev_f = (a_f * z_t + a_t * z_f + a_f * z_f) / (1.0 - conflict)
+        out.append((prev_o, prev_f))
+    return out
 
 
 # --- ego motion -----------------------------------------------------------------------------
