@@ -91,9 +91,9 @@ def _parse_sets(values: list[str] | None) -> dict[str, str]:
     return overrides
 
 
-def _config(config_file: Path | None, sets: list[str] | None) -> GridConfig:
+def _config(config_file: Path | None, sets: list[str] | None, preset: str | None = None) -> GridConfig:
     try:
-        return load_config(config_file, _parse_sets(sets))
+        return load_config(config_file, _parse_sets(sets), preset=preset)
     except ConfigError as exc:
         _fail(str(exc))
         raise  # unreachable: _fail exits
@@ -103,6 +103,13 @@ ConfigOpt = Annotated[
     Path | None,
     typer.Option(
         "--config", "-c", help="TOML grid configuration (see `gridgen config`).", rich_help_panel="Grid"
+    ),
+]
+PresetOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="Start from a named grid preset: default, or reference (the reference code's grids).",
+        rich_help_panel="Grid",
     ),
 ]
 SetOpt = Annotated[
@@ -146,6 +153,7 @@ def convert(
     output: Annotated[Path, typer.Option("--output", "-o", help="Folder for the shards.")],
     config_file: ConfigOpt = None,
     sets: SetOpt = None,
+    preset: PresetOpt = None,
     store_measurements: Annotated[
         bool, typer.Option(help="Also store each sweep's measurement labels.", rich_help_panel="Grid")
     ] = False,
@@ -227,7 +235,7 @@ def convert(
     from gridgen.sources import formats as known_formats
     from gridgen.sources.base import SourceOptions
 
-    config = _config(config_file, sets)
+    config = _config(config_file, sets, preset)
     if fmt is not None and fmt not in known_formats():
         _fail(f"--format {fmt!r} is not a known format; known: {', '.join(known_formats())}")
     if address and executor is not Executor.ray:
@@ -349,10 +357,11 @@ def inspect(
 def config(
     config_file: ConfigOpt = None,
     sets: SetOpt = None,
+    preset: PresetOpt = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of TOML.")] = False,
 ) -> None:
-    """Print the effective grid configuration (defaults, file and --set applied) as TOML."""
-    cfg = _config(config_file, sets)
+    """Print the effective grid configuration (preset, file and --set applied) as TOML."""
+    cfg = _config(config_file, sets, preset)
     typer.echo(json.dumps(cfg.to_dict(), indent=2) if as_json else cfg.to_toml())
 
 
