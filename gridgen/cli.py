@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import sys
+import warnings
 from enum import Enum
 from pathlib import Path
 from typing import Annotated
@@ -68,6 +69,8 @@ def main(
     ] = False,
 ) -> None:
     """Turn LiDAR logs into evidential (Dempster-Shafer) occupancy-grid shards."""
+    # Bad values are reported as frame or log errors; a numeric RuntimeWarning would only add noise.
+    warnings.simplefilter("ignore", RuntimeWarning)
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -292,6 +295,11 @@ def convert(
             f"{report['converted']} converted, {report['up_to_date']} up to date, {report['failed']} failed; "
             f"{len(report['frame_errors'])} frames skipped"
         )
+    if not as_json:
+        from gridgen.convert import grouped_reasons
+
+        for line in grouped_reasons(results):  # why, even with --quiet (failures always print)
+            typer.secho(f"  {line}", fg=typer.colors.YELLOW, err=True)
     if report["failed"]:
         raise typer.Exit(1)
 

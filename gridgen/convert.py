@@ -476,3 +476,33 @@ def summary(results: list[LogResult]) -> dict:
         "frame_errors": [e for r in results for e in r.frame_errors],
         "logs": [asdict(r) for r in results],
     }
+
+
+def grouped_reasons(results: list[LogResult], shown: int = 3) -> list[str]:
+    """Why frames were skipped and logs failed, one line per distinct problem, most frequent first.
+
+    E.g. ``4 frames: bad PCD: COUNT must be >= 0 (000950.pcd frame 0, 000951.pcd frame 1, …)``.
+    """
+    frames: dict[str, list[str]] = {}
+    for result in results:
+        for path, frame, problem in result.frame_problems:
+            where = Path(str(path)).name + ("" if frame is None else f" frame {frame}")
+            frames.setdefault(str(problem), []).append(where)
+    logs: dict[str, list[str]] = {}
+    for result in results:
+        if result.status != "failed" or result.error is None:
+            continue
+        if result.frame_problems and result.error.endswith(result.frame_problems[-1][2]):
+            continue  # --on-error stop: the frame is listed above
+        problem = result.error
+        for prefix in (f"{result.source}: ", f"{result.source} "):
+            if problem.startswith(prefix):
+                problem = problem[len(prefix) :]
+        logs.setdefault(problem, []).append(result.log)
+    lines = []
+    for kind, groups in (("frame", frames), ("log", logs)):
+        for problem, where in sorted(groups.items(), key=lambda item: -len(item[1])):
+            more = ", …" if len(where) > shown else ""
+            noun = kind if len(where) == 1 else f"{kind}s"
+            lines.append(f"{len(where)} {noun}: {problem} ({', '.join(where[:shown])}{more})")
+    return lines

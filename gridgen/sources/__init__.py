@@ -59,22 +59,28 @@ def find_logs(
         found = False
         for cls in candidates:
             for log_path in cls.find(path):
+                found = True  # a log already found through an overlapping input still counts
                 key = log_path.resolve()
                 if key in seen:
                     continue
                 seen.add(key)
-                found = True
                 try:
                     logs.append(cls(log_path, options))
-                except ReaderError as exc:
+                except Exception as exc:  # noqa: BLE001 - a log that cannot be opened fails alone
+                    error = exc if isinstance(exc, ReaderError) else ReaderError(log_path, _describe(exc))
                     if errors is None:
-                        raise
-                    errors.append(exc)
+                        raise error from None
+                    errors.append(error)
         if not found:
             raise ReaderError(
                 path, f"no log of a known format found (formats: {', '.join(sorted(_SOURCES))})"
             )
     return logs
+
+
+def _describe(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return f"cannot open: {type(exc).__name__}: {text}" if text else f"cannot open: {type(exc).__name__}"
 
 
 def _load_builtin() -> None:

@@ -16,7 +16,7 @@ from typing import Any
 
 from gridgen.errors import ReaderError
 from gridgen.sources import register_source
-from gridgen.sources.ros_log import MessageLog, RosLogSource, Skipped, Topic, describe_error
+from gridgen.sources.ros_log import MessageLog, RosLogSource, Skipped, Topic, check_log_file, describe_error
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -99,11 +99,13 @@ class McapLog(MessageLog):
         self.stream.seek(0)
         records = StreamReader(self.stream, emit_chunks=True).records
         while True:
+            start = self.stream.tell()
             try:
                 record = next(records)
             except StopIteration:
                 return
             except Exception as exc:
+                yield from self._partial_chunk(start)
                 yield Skipped(describe_error(exc), final=True)
                 return
             if not isinstance(record, Chunk):
@@ -115,6 +117,27 @@ class McapLog(MessageLog):
                 yield Skipped(f"chunk at {record.message_start_time} ns: {describe_error(exc)}")
                 continue
             yield from inner
+
+    def _partial_chunk(self, start: int) -> Iterator[Any]:
+        """The complete records of an uncompressed chunk cut short at ``start`` (a recording cut in half:
+        rosbag2 writes large uncompressed chunks, so the readable sweeps are inside the cut one)."""
+        from mcap.stream_reader import StreamReader
+
+        self.stream.seek(start)
+        head = self.stream.read(9 + 32)
+        if len(head) < 41 or head[0] != 0x06:  # not a chunk record
+            return
+        name_len = int.from_bytes(head[37:41], "little")
+        if name_len != 0:
+            return  # compressed: nothing usable before its end
+        self.stream.seek(start + 41 + 8)  # past the (empty) compression name and records length
+        body = io.BytesIO(self.stream.read())
+        inner = StreamReader(body, skip_magic=True).records
+        while True:
+            try:
+                yield next(inner)
+            except Exception:  # the cut: the rest of the chunk is gone
+                return
 
     def topics(self) -> dict[str, Topic]:
         """Topics with their schema names (ROS 2 spelling) and message counts."""
@@ -277,13 +300,19 @@ class McapSource(RosLogSource):
     def find(cls, root: Path) -> list[Path]:
         """Every plain MCAP file at or below ``root``."""
         root = Path(root)
-        if root.is_file():
-            return [root] if cls.detect(root) else []
-        return sorted(p for p in root.rglob("*.mcap") if cls.detect(p))
+        if not root.is_dir():
+            return [root] if _claims(root) else []
+        return sorted(p for p in root.rglob("*.mcap") if _claims(p))
 
     def open_log(self) -> MessageLog:
-        """The file opened with the mcap reader."""
+        """The file opened with the mcap reader (a file without the MCAP magic is refused, naming it)."""
+        check_log_file(self.path, MCAP_MAGIC, "an MCAP file (bad magic)")
         return McapLog(self.path)
+
+
+def _claims(path: Path) -> bool:
+    """A ``.mcap`` that is no directory and not a rosbag2 storage file: garbage fails when opened."""
+    return path.suffix == ".mcap" and not path.is_dir() and not _in_rosbag2_folder(path)
 
 
 __all__ = ["McapLog", "McapSource", "normalize_msgtype"]

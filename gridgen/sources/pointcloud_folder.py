@@ -23,7 +23,7 @@ from gridgen.frame import Frame
 from gridgen.sources import register_source
 from gridgen.sources.base import LogSource, OnError, check_time_ns, identity_with_file, raise_error
 from gridgen.sources.kitti_odometry import read_pose_file, read_times
-from gridgen.sources.points import INTENSITY_NAMES, finite_points
+from gridgen.sources.points import INTENSITY_NAMES, check_regular_file, finite_points
 
 SUFFIXES = (".pcd", ".ply")
 _PCD_TYPES = {
@@ -135,6 +135,7 @@ def read_pcd(path: Path, index: int = 0) -> np.ndarray:
 
 def _read_cloud(path: Path, index: int, parse, kind: str) -> np.ndarray:
     """Read a file, parse it into named columns with ``parse`` and keep the finite points."""
+    check_regular_file(path, index)
     try:
         raw = Path(path).read_bytes()
     except OSError as exc:
@@ -193,8 +194,11 @@ def parse_pcd(raw: bytes) -> dict[str, np.ndarray]:
         counts_n = [int(c) for c in counts]
     except (KeyError, ValueError):
         raise ValueError(f"unsupported TYPE/SIZE {list(zip(types, sizes, strict=True))}") from None
-    if any(c < 1 for c in counts_n):
-        raise ValueError("COUNT must be >= 1")
+    if any(c < 0 for c in counts_n):
+        raise ValueError("COUNT must be >= 0")
+    empty = [f for f, c in zip(fields, counts_n, strict=True) if c == 0 and f != "_"]
+    if empty:  # COUNT 0 is how PCL writes zero-width padding ('_'); a named field needs values
+        raise ValueError(f"field(s) {', '.join(empty)} have COUNT 0 (only padding fields '_' may)")
     width, height, points = (
         _int_field(header, "WIDTH"),
         _int_field(header, "HEIGHT"),
@@ -212,7 +216,7 @@ def parse_pcd(raw: bytes) -> dict[str, np.ndarray]:
         if len(body) < dtype.itemsize * points:
             raise ValueError(f"binary data holds {len(body) // max(dtype.itemsize, 1)} of {points} points")
         table = np.frombuffer(body, dtype=dtype, count=points)
-        return {n: table[n][:, 0] for n in names}
+        return {n: table[n][:, 0] for n, c in zip(names, counts_n, strict=True) if c}
     if mode == "binary_compressed":
         return _pcd_compressed(body, names, dtypes, counts_n, points)
     raise ValueError(f"unknown DATA format {mode!r}")
@@ -228,7 +232,7 @@ def _pcd_ascii(body: bytes, names: list[str], counts: list[int], points: int) ->
         raise ValueError(f"ascii data holds {values.size} numbers, expected {points} points × {width}")
     table = values.reshape(points, width)
     offsets = np.cumsum([0] + counts[:-1])
-    return {n: table[:, o] for n, o in zip(names, offsets, strict=True)}
+    return {n: table[:, o] for n, o, c in zip(names, offsets, counts, strict=True) if c}
 
 
 def _pcd_compressed(
@@ -247,8 +251,9 @@ def _pcd_compressed(
     offset = 0
     # column-major: all values of one field, then all of the next
     for n, d, c, s in zip(names, dtypes, counts, sizes, strict=True):
-        column = np.frombuffer(data, dtype="<" + d, count=points * c, offset=offset).reshape(points, c)
-        out[n] = column[:, 0]
+        if c:
+            column = np.frombuffer(data, dtype="<" + d, count=points * c, offset=offset).reshape(points, c)
+            out[n] = column[:, 0]
         offset += s * points
     return out
 
@@ -306,7 +311,11 @@ def parse_ply(raw: bytes) -> dict[str, np.ndarray]:
 
 
 def _ply_ascii(body: bytes, elements) -> dict[str, np.ndarray]:
-    lines = body.splitlines()
+    lines = [line for line in body.splitlines() if line.strip()]
+    expected = sum(count for _, count, _ in elements)
+    if len(lines) > expected:
+        counts = ", ".join(f"{name} {count}" for name, count, _ in elements)
+        raise ValueError(f"element counts ({counts}) disagree with the body: {len(lines)} lines")
     row = 0
     for name, count, props in elements:
         if count < 0 or row + count > len(lines):
@@ -340,9 +349,26 @@ def _ply_binary(body: bytes, elements, order: str) -> dict[str, np.ndarray]:
             raise ValueError(f"element {name}: data holds {len(body) - offset} of {need} bytes")
         if name == "vertex":
             table = np.frombuffer(body, dtype=dtype, count=count, offset=offset)
+            _check_ply_rest(body, elements, name, count, offset + need, order)
             return {p: table[p] for p, _ in props}
         offset += need
     raise ValueError("no vertex element")
+
+
+def _check_ply_rest(body: bytes, elements, vertex: str, count: int, end: int, order: str) -> None:
+    """Refuse bytes left over after the last element: the vertex count disagrees with the body.
+
+    Only checkable when every element after the vertices has fixed-size properties (no lists).
+    """
+    after = elements[[e[0] for e in elements].index(vertex) + 1 :]
+    if any(t is None for _, _, props in after for _, t in props):
+        return
+    total = end + sum(np.dtype([(p, order + t) for p, t in props]).itemsize * n for _, n, props in after)
+    if total != len(body):
+        raise ValueError(
+            f"element {vertex} count {count} disagrees with the body: "
+            f"the header accounts for {total} bytes, the body has {len(body)}"
+        )
 
 
 def read_cloud(path: Path, index: int = 0) -> np.ndarray:
@@ -398,7 +424,7 @@ class PointCloudFolderSource(LogSource):
     def sweeps(self) -> list[Path]:
         """The cloud files in time order when every name is a timestamp (``9.5.pcd`` before ``10.0.pcd``),
         else sorted by name."""
-        files = sorted(p for p in self.path.iterdir() if p.suffix.lower() in SUFFIXES and p.is_file())
+        files = sorted(p for p in self.path.iterdir() if p.suffix.lower() in SUFFIXES and not p.is_dir())
         times = [stem_time_ns(p.stem) for p in files]
         if files and all(t is not None for t in times):
             files = [p for _, p in sorted(zip(times, files, strict=True))]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import stat
 from pathlib import Path
 
 import numba
@@ -43,9 +45,21 @@ def finite_points(points: np.ndarray, path: Path | str, index: int) -> np.ndarra
     return points[:kept]
 
 
+def check_regular_file(path: Path | str, index: int | None = None) -> None:
+    """Refuse a FIFO, socket or device named like a sweep (reading one could block forever)."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as exc:
+        raise FrameError(path, f"cannot read sweep: {exc.strerror or exc}", frame=index) from None
+    if not stat.S_ISREG(mode):
+        kind = "a FIFO" if stat.S_ISFIFO(mode) else "a directory" if stat.S_ISDIR(mode) else "a special file"
+        raise FrameError(path, f"is {kind}, not a regular file", frame=index)
+
+
 def read_velodyne_bin(path: Path | str, index: int = 0) -> np.ndarray:
     """The finite points of one KITTI ``.bin`` sweep as (N, 4) float32; a bad sweep raises FrameError."""
     try:
+        check_regular_file(path, index)
         size = Path(path).stat().st_size
         if size % KITTI_POINT_BYTES:
             raise FrameError(

@@ -11,10 +11,12 @@ sweep's pose is T_fixed<-cloud frame at its header stamp, interpolated between t
 
 from __future__ import annotations
 
+import stat
 from abc import abstractmethod
 from collections.abc import Collection, Iterator
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -384,6 +386,22 @@ class RosLogSource(LogSource):
             except TfError as exc:
                 raise ReaderError(self.path, f"inconsistent tf: {exc}") from None
         return tf, damage
+
+
+def check_log_file(path: Path, magic: bytes, what: str) -> None:
+    """Refuse a log file that is not a regular file, is empty, or does not start with ``magic``."""
+    try:
+        mode = path.stat().st_mode
+        if not stat.S_ISREG(mode):
+            raise ReaderError(path, "not a regular file (a FIFO or device?)")
+        if path.stat().st_size == 0:
+            raise ReaderError(path, "empty file (0 bytes)")
+        with path.open("rb") as f:
+            head = f.read(len(magic))
+    except OSError as exc:
+        raise ReaderError(path, f"cannot read: {exc.strerror or exc}") from None
+    if head != magic:
+        raise ReaderError(path, f"cannot open: not {what}")
 
 
 def describe_error(exc: BaseException) -> str:

@@ -8,6 +8,7 @@ log; a log without them (rosbag2 before Iron) is decoded with the ROS 1 Noetic o
 from __future__ import annotations
 
 import heapq
+import io
 import itertools
 from collections.abc import Collection, Iterator
 from pathlib import Path
@@ -15,7 +16,7 @@ from typing import Any
 
 from gridgen.errors import ReaderError
 from gridgen.sources import register_source
-from gridgen.sources.ros_log import MessageLog, RosLogSource, Skipped, Topic, describe_error
+from gridgen.sources.ros_log import MessageLog, RosLogSource, Skipped, Topic, check_log_file, describe_error
 
 
 class RosbagsLog(MessageLog):
@@ -112,15 +113,22 @@ class Rosbag1Source(RosLogSource):
 
     @classmethod
     def find(cls, root: Path) -> list[Path]:
-        """Every ROS 1 bag at or below ``root``."""
+        """Every ``.bag`` at or below ``root``: one that is no ROS 1 bag fails when opened, never silently."""
         root = Path(root)
-        if root.is_file():
-            return [root] if cls.detect(root) else []
-        return sorted(p for p in root.rglob("*.bag") if cls.detect(p))
+        if not root.is_dir():
+            return [root] if root.suffix == ".bag" or cls.detect(root) else []
+        return sorted(p for p in root.rglob("*.bag") if not p.is_dir())
 
     def open_log(self) -> MessageLog:
-        """The bag opened with rosbags."""
-        return RosbagsLog(self.path, ros2=False)
+        """The bag opened with rosbags (a file without the ROS bag magic is refused, naming it)."""
+        check_log_file(self.path, b"#ROSBAG V2.0\n", "a ROS 1 bag (no '#ROSBAG V2.0' magic)")
+        try:
+            return RosbagsLog(self.path, ros2=False)
+        except ReaderError:  # no usable index (a bag cut short): read what is there, in file order
+            scan = Ros1ScanLog(self.path, "the bag's index is unreadable (cut short?), read in file order")
+            if not scan.connections:
+                raise
+            return scan
 
 
 @register_source
@@ -147,8 +155,131 @@ class Rosbag2Source(RosLogSource):
         return sorted(p.parent for p in root.rglob("metadata.yaml") if cls.detect(p.parent))
 
     def open_log(self) -> MessageLog:
-        """The folder opened with rosbags."""
-        return RosbagsLog(self.path, ros2=True)
+        """The folder opened with rosbags; a damaged (cut short) MCAP storage is read up to the damage."""
+        try:
+            return RosbagsLog(self.path, ros2=True)
+        except ReaderError:
+            storage = sorted(self.path.glob("*.mcap"))
+            if len(storage) != 1:
+                raise
+            from gridgen.sources.mcap_file import McapLog
+
+            log = McapLog(storage[0])
+            if log.damage is None or not log.channels:
+                log.close()
+                raise
+            return log
 
 
 __all__ = ["Rosbag1Source", "Rosbag2Source", "RosbagsLog"]
+
+
+class Ros1ScanLog(MessageLog):
+    """A ROS 1 bag read record by record from the start, for a bag whose index is unreadable (cut short).
+
+    The sweeps before the damage come out; the damage itself is one final :class:`Skipped` item. A
+    corrupt chunk in the middle is skipped and reading goes on with the next record.
+    """
+
+    def __init__(self, path: Path, damage: str) -> None:
+        self.path = path
+        self.damage = damage
+        self.connections: dict[int, tuple[str, str, str]] = {}  # conn id -> topic, msgtype, definition
+        self.counts: dict[int, int] = {}
+        self._typestore: Any = None
+        self._registered: set[str] = set()
+        for item in self._records():
+            if isinstance(item, tuple) and item[0] == "msg":
+                self.counts[item[1]] = self.counts.get(item[1], 0) + 1
+
+    def _records(self) -> Iterator[Any]:
+        """("msg", conn, time ns, bytes) items and :class:`Skipped` damage, in file order."""
+        from rosbags.rosbag1.reader import Header, RecordType, decompressors, read_bytes, read_uint32
+
+        size = self.path.stat().st_size
+        with self.path.open("rb") as f:
+            f.seek(13)  # past the magic
+            while f.tell() < size:
+                pos = f.tell()
+                try:
+                    header = Header.read(f)
+                    op = header.get_uint8("op")
+                    data = read_bytes(f, read_uint32(f))
+                except Exception as exc:
+                    yield Skipped(f"record at byte {pos}: {describe_error(exc)}", final=True)
+                    return
+                if op == RecordType.CHUNK:
+                    try:
+                        raw = decompressors[header.get_string("compression")](data)
+                    except Exception as exc:
+                        yield Skipped(f"chunk at byte {pos}: {describe_error(exc)}")
+                        continue
+                    yield from self._inner(io.BytesIO(raw), pos)
+                elif op in (RecordType.CONNECTION, RecordType.MSGDATA):
+                    yield from self._inner(io.BytesIO(_record_bytes(header, data)), pos)
+
+    def _inner(self, chunk: io.BytesIO, pos: int) -> Iterator[Any]:
+        """The connection and message records inside one chunk (damage: one Skipped, then the next chunk)."""
+        from rosbags.rosbag1.reader import Header, RecordType, normalize, read_bytes, read_uint32
+        from rosbags.typesys.msg import normalize_msgtype as ros2_name
+
+        end = len(chunk.getbuffer())
+        while chunk.tell() < end:
+            try:
+                header = Header.read(chunk)
+                op = header.get_uint8("op")
+                data = read_bytes(chunk, read_uint32(chunk))
+                if op == RecordType.CONNECTION:
+                    fields = Header.read(io.BytesIO(len(data).to_bytes(4, "little") + data))
+                    self.connections[header.get_uint32("conn")] = (
+                        normalize(header.get_string("topic")),
+                        ros2_name(fields.get_string("type")),
+                        fields.get_string("message_definition"),
+                    )
+                elif op == RecordType.MSGDATA:
+                    yield "msg", header.get_uint32("conn"), header.get_time("time"), data
+            except Exception as exc:
+                yield Skipped(f"chunk at byte {pos}: {describe_error(exc)}")
+                return
+
+    def topics(self) -> dict[str, Topic]:
+        """Topics with their (ROS 2 spelling) types and the message counts found by the scan."""
+        out: dict[str, Topic] = {}
+        for conn, (topic, msgtype, _) in self.connections.items():
+            old = out.get(topic)
+            out[topic] = Topic(topic, msgtype, self.counts.get(conn, 0) + (old.count if old else 0))
+        return out
+
+    def raw_messages(self, topics: Collection[str]) -> Iterator[tuple[str, int, Any]]:
+        """(topic, log time, (msgtype, definition, bytes)) in file order; damage as Skipped items."""
+        wanted = set(topics)
+        for item in self._records():
+            if isinstance(item, Skipped):
+                yield "", 0, item
+                continue
+            _, conn, t_ns, data = item
+            topic, msgtype, definition = self.connections.get(conn, ("", "", ""))
+            if topic in wanted:
+                yield topic, t_ns, (msgtype, definition, data)
+
+    def decode(self, topic: str, raw: Any) -> Any:
+        """The message deserialised with the bag's own definition of its type."""
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+        msgtype, definition, data = raw
+        if self._typestore is None:
+            self._typestore = get_typestore(Stores.EMPTY)
+        if msgtype not in self._registered:
+            types = get_types_from_msg(definition, msgtype)
+            self._typestore.register({k: v for k, v in types.items() if k not in self._typestore.fielddefs})
+            self._registered.add(msgtype)
+        return self._typestore.deserialize_ros1(data, msgtype)
+
+
+def _record_bytes(header: Any, data: bytes) -> bytes:
+    """A top-level record re-serialised (header, data), to be parsed like a record inside a chunk."""
+    fields = b"".join(
+        len(name.encode() + b"=" + value).to_bytes(4, "little") + name.encode() + b"=" + value
+        for name, value in header.items()
+    )
+    return len(fields).to_bytes(4, "little") + fields + len(data).to_bytes(4, "little") + data
