@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from gridgen.config import GridConfig
-from gridgen.errors import FrameError, GridgenError, ReaderError
+from gridgen.errors import FrameError, GridgenError, ReaderError, ShardError
 from gridgen.frame import Frame
 from gridgen.shards import (
     NO_SPACE_ERRNOS,
@@ -164,7 +164,7 @@ def log_error(path: object, exc: BaseException) -> str:
         text = f"{type(exc).__name__}: {text}" if text else type(exc).__name__
         if isinstance(exc, OSError) and exc.strerror:
             text = f"{exc.filename or path}: {exc.strerror}"
-    if str(path) not in text:
+    if str(path) not in text and not isinstance(exc, ShardError):  # a ShardError names its shard
         text = f"{path}: {text}"
     return text
 
