@@ -3,7 +3,7 @@
     python benchmarks/bench_train.py [--size 128] [--steps 3] [--models prednet,prednet_taa]
 
 Synthetic 128 × 128 shards (moving squares) are written to a temporary folder. Every model is built with
-the ``--preset quick`` arguments (pipelines.train.QUICK_MODEL_KWARGS) and timed on one optimiser step of
+the ``--preset quick`` arguments (``models.info(name).presets``) and timed on one optimiser step of
 each stage's loss (batch 1, 20 frames, float32 on the CPU). The loader share is the time a training loop
 with 2 workers spends waiting for its next batch, over the loop's total time (target < 5 %).
 """
@@ -23,7 +23,7 @@ import models
 from gridgen.config import GridConfig
 from gridgen.shards import ShardWriter
 from pipelines.data import GridSequences, collate_windows
-from pipelines.train import QUICK_MODEL_KWARGS, TrainConfig, build_model, has_error_mode, stage_loss
+from pipelines.train import TrainConfig, build_model, has_error_mode, stage_loss
 
 
 def write_shards(root: Path, size: int, n_logs: int = 3, n_frames: int = 120) -> Path:
@@ -59,7 +59,7 @@ def loader_rate(dataset: GridSequences, workers: int, n: int) -> float:
 def step_time(name: str, dataset: GridSequences, stage: str, steps: int) -> tuple[float, int]:
     """Mean seconds per optimiser step of ``stage`` (after one warm-up step) and the parameter count."""
     size = int(dataset.grid["grid_size"])
-    model, _ = build_model(name, QUICK_MODEL_KWARGS.get(name, {}), size)
+    model, _ = build_model(name, models.info(name).preset_kwargs("quick"), size)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     config = TrainConfig(model=name)
     frames = dataset[0]["frames"][None]
@@ -78,7 +78,7 @@ def step_time(name: str, dataset: GridSequences, stage: str, steps: int) -> tupl
 def loader_share(name: str, dataset: GridSequences, steps: int) -> float:
     """Fraction of a 2-worker training loop's time spent waiting for batches."""
     size = int(dataset.grid["grid_size"])
-    model, _ = build_model(name, QUICK_MODEL_KWARGS.get(name, {}), size)
+    model, _ = build_model(name, models.info(name).preset_kwargs("quick"), size)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     config = TrainConfig(model=name)
     errors = has_error_mode(model)
@@ -106,7 +106,7 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=128)
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--windows", type=int, default=200, help="windows read per loader measurement")
-    parser.add_argument("--models", default=",".join(models.names()))
+    parser.add_argument("--models", default=",".join(models.names(baselines=False)))
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         dataset = GridSequences(write_shards(Path(tmp), args.size), window=20, split="all", stride=1)

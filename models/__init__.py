@@ -17,10 +17,11 @@ The interface every model in the zoo shares
 * Nothing fixes a device or dtype: move the model with ``.to()``; CPU/CUDA, float32 and bf16 autocast.
 """
 
+import models.baselines  # noqa: F401  (registers persistence, ego_persistence, flow)
 import models.cdna  # noqa: F401
 import models.convlstm  # noqa: F401
 import models.prednet  # noqa: F401  (registers prednet, prednet_taa, prednet_saa)
 import models.predrnnpp  # noqa: F401
-from models._registry import build, names, register_model
+from models._registry import ModelInfo, build, info, names, register_model, unregister_model
 
-__all__ = ["build", "names", "register_model"]
+__all__ = ["ModelInfo", "build", "info", "names", "register_model", "unregister_model"]

@@ -1,33 +1,88 @@
-"""Name → constructor registry: ``@register_model`` records a builder, ``build`` calls it."""
+"""Name → constructor registry: ``@register_model`` records a builder and what is known about it."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, overload
 
 import torch.nn as nn
 
-_BUILDERS: dict[str, Callable[..., nn.Module]] = {}
+Builder = Callable[..., nn.Module]
 
 
-def register_model(fn: Callable[..., nn.Module]) -> Callable[..., nn.Module]:
-    """Record ``fn`` under its function name; a name can be registered once."""
-    name = fn.__name__
-    if name in _BUILDERS:
-        raise ValueError(f"model {name!r} is already registered")
-    _BUILDERS[name] = fn
-    return fn
+@dataclass(frozen=True)
+class ModelInfo:
+    """A registered model: its builder and the facts the pipelines need without building it.
+
+    ``baseline``: a non-learned predictor (no parameters, nothing to train). ``uses_poses``: its forward
+    also takes ``poses`` (B, T, 4, 4), the grid frame of every frame in the log's world frame, and
+    ``resolution_m`` — including the poses of the frames it predicts, so its scores use knowledge a
+    predictor would not have.
+    """
+
+    name: str
+    builder: Builder
+    baseline: bool = False
+    uses_poses: bool = False
+    presets: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def preset_kwargs(self, preset: str) -> dict[str, Any]:
+        """The build arguments of a training preset (e.g. "quick", "cpu"); {} for the paper's sizes."""
+        return dict(self.presets.get(preset, {}))
 
 
-def names() -> list[str]:
-    """Every registered model name, sorted."""
-    return sorted(_BUILDERS)
+_MODELS: dict[str, ModelInfo] = {}
+
+
+@overload
+def register_model(fn: Builder) -> Builder: ...
+
+
+@overload
+def register_model(
+    *, baseline: bool = False, uses_poses: bool = False, presets: dict[str, dict[str, Any]] | None = None
+) -> Callable[[Builder], Builder]: ...
+
+
+def register_model(
+    fn: Builder | None = None,
+    *,
+    baseline: bool = False,
+    uses_poses: bool = False,
+    presets: dict[str, dict[str, Any]] | None = None,
+) -> Builder | Callable[[Builder], Builder]:
+    """Record ``fn`` under its function name: ``@register_model``, or with facts, e.g.
+    ``@register_model(presets={"quick": {...}})`` (the build arguments a training preset uses)."""
+
+    def record(builder: Builder) -> Builder:
+        name = builder.__name__
+        if name in _MODELS:
+            raise ValueError(f"model {name!r} is already registered")
+        _MODELS[name] = ModelInfo(name, builder, baseline, uses_poses, dict(presets or {}))
+        return builder
+
+    return record(fn) if fn is not None else record
+
+
+def unregister_model(name: str) -> None:
+    """Remove ``name`` from the registry (tests and plugins that register models temporarily)."""
+    _MODELS.pop(name, None)
+
+
+def names(*, baselines: bool | None = None) -> list[str]:
+    """Registered model names, sorted; ``baselines=True``/``False`` keeps only baselines / learned models."""
+    return sorted(n for n, i in _MODELS.items() if baselines is None or i.baseline == baselines)
+
+
+def info(name: str) -> ModelInfo:
+    """What the registry knows about ``name``; KeyError listing the names when unknown."""
+    try:
+        return _MODELS[name]
+    except KeyError:
+        raise KeyError(f"unknown model {name!r}; available: {', '.join(names())}") from None
 
 
 def build(name: str, **overrides: Any) -> nn.Module:
     """Construct model ``name`` at the paper's configuration, with keyword overrides."""
-    try:
-        builder = _BUILDERS[name]
-    except KeyError:
-        raise KeyError(f"unknown model {name!r}; available: {', '.join(names())}") from None
-    return builder(**overrides)
+    return info(name).builder(**overrides)

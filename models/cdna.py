@@ -37,6 +37,7 @@ import torch.nn.functional as F
 
 from models._registry import register_model
 from models.convlstm import ConvLSTMCell, LSTMState, check_frames, rollout
+from models.layers import EvidentialHead, check_head
 
 
 def apply_kernels(previous: torch.Tensor, kernels: torch.Tensor) -> torch.Tensor:
@@ -72,8 +73,10 @@ class CDNA(nn.Module):
         num_kernels: int = 10,
         kernel_size: int = 5,
         kernel_pool: int = 6,
+        head: str = "direct",
     ):
         super().__init__()
+        self.evidential = check_head(head) == "evidential"
         if len(lstm_channels) != 7:
             raise ValueError(f"lstm_channels needs the 7 widths of Finn et al.'s stack, got {lstm_channels}")
         if kernel_size % 2 != 1:
@@ -110,11 +113,14 @@ class CDNA(nn.Module):
         self.enc6_norm = _norm(c7 + c1)
         self.masks = nn.Conv2d(c7 + c1, num_kernels + 1, 1)
         self.kernels = nn.Linear(c5 * kernel_pool**2, num_kernels * kernel_size**2)
+        # evidential: a zero-initialised logit correction of the advected grid, so mass can also appear
+        self.correction = EvidentialHead(c7 + c1, 1) if self.evidential else None
 
     def transforms(
         self, previous: torch.Tensor, state: list[LSTMState] | None
-    ) -> tuple[torch.Tensor, torch.Tensor, list[LSTMState]]:
-        """From the previous grid: kernels (B, K, k, k), masks (B, K + 1, H, W) and the new states."""
+    ) -> tuple[torch.Tensor, torch.Tensor, list[LSTMState], torch.Tensor]:
+        """From the previous grid: kernels (B, K, k, k), masks (B, K + 1, H, W), the new states and the
+        full-resolution decoder features."""
         if previous.shape[-2] % 8 or previous.shape[-1] % 8:
             raise ValueError(f"grid size {tuple(previous.shape[-2:])} must be divisible by 8")
         old = state if state is not None else [None] * len(self.lstm)
@@ -139,14 +145,17 @@ class CDNA(nn.Module):
         pooled = F.adaptive_avg_pool2d(hidden5, self.kernel_pool).flatten(1)
         logits = self.kernels(pooled).view(-1, self.num_kernels, self.kernel_size**2)
         kernels = torch.softmax(logits, dim=-1).view(-1, self.num_kernels, self.kernel_size, self.kernel_size)
-        return kernels, masks, new
+        return kernels, masks, new, enc6
 
     def step(
         self, previous: torch.Tensor, state: list[LSTMState] | None
     ) -> tuple[torch.Tensor, list[LSTMState]]:
         """Predict the next grid as a masked composite of moved copies of ``previous``."""
-        kernels, masks, state = self.transforms(previous, state)
-        return composite(previous, kernels, masks).clamp(0.0, 1.0), state
+        kernels, masks, state, features = self.transforms(previous, state)
+        advected = composite(previous, kernels, masks).clamp(0.0, 1.0)
+        if self.correction is not None:
+            return self.correction(features, advected), state
+        return advected, state
 
     def forward(self, frames: torch.Tensor, n_context: int) -> torch.Tensor:
         """(B, T, C, H, W) grids in [0, 1] -> (B, T, C, H, W) one-step-ahead predictions in [0, 1]."""
@@ -154,7 +163,15 @@ class CDNA(nn.Module):
         return rollout(self.step, frames, n_context)
 
 
-@register_model
+CDNA_SMALL = [8, 8, 16, 16, 32, 16, 8]
+
+
+@register_model(
+    presets={
+        "quick": {"lstm_channels": CDNA_SMALL},
+        "cpu": {"lstm_channels": CDNA_SMALL, "head": "evidential"},
+    }
+)
 def cdna(**overrides: Any) -> CDNA:
     """CDNA at its default configuration (10 kernels of 5×5, 7,414,277 parameters), with overrides."""
     return CDNA(**overrides)

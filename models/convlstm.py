@@ -27,6 +27,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from models._registry import register_model
+from models.layers import EvidentialHead, GlobalMotion, check_head, check_motion
 
 State = TypeVar("State")
 LSTMState = tuple[torch.Tensor, torch.Tensor]
@@ -91,8 +92,12 @@ class ConvLSTM(nn.Module):
         channels: Sequence[int] = (64, 128, 128),
         kernel_size: int = 3,
         forget_bias: float = 1.0,
+        head: str = "direct",
+        motion: bool = False,
     ):
         super().__init__()
+        self.evidential = check_head(head) == "evidential"
+        self.motion = GlobalMotion(channels[-1]) if check_motion(motion, head) else None
         if len(channels) < 1:
             raise ValueError("channels needs at least one entry")
         self.in_channels = in_channels
@@ -115,7 +120,11 @@ class ConvLSTM(nn.Module):
             nn.ConvTranspose2d(a, b, 4, stride=2, padding=1)
             for a, b in zip(top_down, out_widths, strict=True)
         )
-        self.head = nn.Conv2d(out_widths[-1], in_channels, 1)
+        self.head = (
+            EvidentialHead(out_widths[-1], 1)
+            if self.evidential
+            else nn.Conv2d(out_widths[-1], in_channels, 1)
+        )
 
     def step(self, x: torch.Tensor, state: list[LSTMState] | None) -> tuple[torch.Tensor, list[LSTMState]]:
         """Predict the next grid from grid ``x`` and the per-layer states (None: zeros)."""
@@ -128,11 +137,15 @@ class ConvLSTM(nn.Module):
         for down, cell, s in zip(self.down, self.encoder, old[: len(self.encoder)], strict=True):
             h, s = cell(F.leaky_relu(down(h), 0.2), s)
             new.append(s)
+        deepest = h
         for up, cell, s in zip(self.up, self.forecaster, old[len(self.encoder) :], strict=True):
             h, s = cell(h, s)
             new.append(s)
             h = F.leaky_relu(up(h), 0.2)
-        return torch.sigmoid(self.head(h)), new
+        if not self.evidential:
+            return torch.sigmoid(self.head(h)), new
+        previous = x if self.motion is None else GlobalMotion.warp(x, self.motion(deepest))
+        return self.head(h, previous), new
 
     def forward(self, frames: torch.Tensor, n_context: int) -> torch.Tensor:
         """(B, T, C, H, W) grids in [0, 1] -> (B, T, C, H, W) one-step-ahead predictions in (0, 1)."""
@@ -140,7 +153,9 @@ class ConvLSTM(nn.Module):
         return rollout(self.step, frames, n_context)
 
 
-@register_model
+@register_model(
+    presets={"quick": {"channels": [16, 32, 32]}, "cpu": {"channels": [16, 32, 32], "head": "evidential"}}
+)
 def convlstm(**overrides: Any) -> ConvLSTM:
     """ConvLSTM encoder–forecaster at its default configuration, with keyword overrides."""
     return ConvLSTM(**overrides)

@@ -157,3 +157,96 @@ def relative_attention_over_frames(
     logits = logits + relative_logits(q, table_h, table_w, height, width).unsqueeze(-2)
     probs = F.softmax(logits, dim=-1)
     return probs.flatten(-2) @ (v * weights[..., :, None, None]).flatten(-3, -2)
+
+
+HEADS = ("direct", "evidential")
+"""Output heads: ``direct`` is the paper's unconstrained decoder; ``evidential`` always gives valid masses."""
+
+
+def check_head(head: str) -> str:
+    """``head`` if it names an output head, else a ValueError listing them."""
+    if head not in HEADS:
+        raise ValueError(f"head must be one of {HEADS}, got {head!r}")
+    return head
+
+
+def check_motion(motion: bool, head: str) -> bool:
+    """``motion`` if the head can use it: a learned grid motion moves the evidential head's previous grid."""
+    if motion and head != "evidential":
+        raise ValueError("motion=True needs head='evidential' (it moves the grid the head corrects)")
+    return bool(motion)
+
+
+def mass_log_prior(masses: Tensor, eps: float = 1e-3) -> Tensor:
+    """(B, 2, H, W) masses (m_O, m_F) → (B, 3, H, W) logits log(m + eps) of (occupied, free, unknown).
+
+    softmax of these logits returns the masses (up to ``eps``), so a zero correction on top of them
+    predicts exactly the grid it was given.
+    """
+    m = masses.float().clamp(0.0, 1.0)
+    unknown = (1.0 - m.sum(dim=1, keepdim=True)).clamp(min=0.0)
+    return torch.log(torch.cat([m, unknown], dim=1) + eps)
+
+
+class EvidentialHead(nn.Module):
+    """Valid masses from features: softmax over {O, F, Θ} of conv(features) (+ the previous grid's logits).
+
+    The output (m_O, m_F) = the first two softmax probabilities, so m_O, m_F ≥ 0 and m_O + m_F ≤ 1 for any
+    input and any weights. With ``residual`` the logits are a correction to ``mass_log_prior(previous)``,
+    initialised to zero: an untrained model repeats its input grid and learns what changes
+    (Mohajerin & Rohani 2019 learn the difference to the last grid the same way).
+    """
+
+    def __init__(self, in_channels: int, kernel_size: int = 3, *, residual: bool = True, scale: int = 1):
+        super().__init__()
+        self.residual = residual
+        self.scale = scale
+        self.conv = nn.Conv2d(in_channels, 3 * scale * scale, kernel_size, padding=kernel_size // 2)
+        if residual:
+            nn.init.zeros_(self.conv.weight)
+            nn.init.zeros_(self.conv.bias)
+
+    def forward(self, features: Tensor, previous: Tensor | None = None) -> Tensor:
+        """(B, in, h, w) features [and (B, 2, H, W) previous masses] → (B, 2, H, W) masses."""
+        logits = self.conv(features).float()
+        if self.scale > 1:
+            logits = F.pixel_shuffle(logits, self.scale)
+        if self.residual:
+            if previous is None:
+                raise ValueError("a residual evidential head needs the previous grid")
+            logits = logits + mass_log_prior(previous)
+        # float32 even under autocast: bf16 rounding of the two probabilities could break m_O + m_F ≤ 1
+        return torch.softmax(logits, dim=1)[:, :2]
+
+
+class GlobalMotion(nn.Module):
+    """A learned rigid motion of the whole grid per step, read from pooled features, and the warp it makes.
+
+    ``forward`` maps (B, C, h, w) features to (B, 3) = (shift along H in cells, shift along W in cells,
+    rotation in radians) through a zero-initialised linear layer, so an untrained model does not move the
+    grid. ``warp`` moves (B, C, H, W) grids by it with bilinear sampling; cells from beyond the border read
+    0 (unknown). For ego motion the static world moves as one, which a handful of parameters learns far
+    faster than convolutions do (the static path of a double-prong predictor).
+    """
+
+    def __init__(self, in_channels: int) -> None:
+        super().__init__()
+        self.linear = nn.Linear(in_channels, 3)
+        nn.init.zeros_(self.linear.weight)
+        nn.init.zeros_(self.linear.bias)
+
+    def forward(self, features: Tensor) -> Tensor:
+        """(B, C, h, w) → (B, 3) motion of the next step."""
+        return self.linear(features.float().mean(dim=(2, 3)))
+
+    @staticmethod
+    def warp(grid: Tensor, motion: Tensor) -> Tensor:
+        """dst(q) = src(R(θ)·q + t) for (B, C, H, W) ``grid`` and (B, 3) ``motion`` (cells, cells, rad)."""
+        b, _, h, w = grid.shape
+        cos, sin = torch.cos(motion[:, 2]), torch.sin(motion[:, 2])
+        # affine_grid works in normalised coordinates (x along W, y along H, both in [-1, 1])
+        theta = torch.zeros(b, 2, 3, device=grid.device, dtype=torch.float32)
+        theta[:, 0, 0], theta[:, 0, 1], theta[:, 0, 2] = cos, -sin * h / w, 2.0 * motion[:, 1] / w
+        theta[:, 1, 0], theta[:, 1, 1], theta[:, 1, 2] = sin * w / h, cos, 2.0 * motion[:, 0] / h
+        coords = F.affine_grid(theta, [b, 1, h, w], align_corners=False)
+        return F.grid_sample(grid.float(), coords, mode="bilinear", padding_mode="zeros", align_corners=False)

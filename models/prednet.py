@@ -41,7 +41,7 @@ from torch import Tensor
 
 from models._registry import register_model
 from models.attention import SAAConvLSTMCell, TAAConvLSTMCell
-from models.layers import ConvLSTMCell
+from models.layers import ConvLSTMCell, EvidentialHead, GlobalMotion, check_head, check_motion
 
 CHANNELS_LAST_MIN_CELLS = 32 * 32  # plain layers at least this large run channels-last (faster on CPU)
 
@@ -81,8 +81,11 @@ class PredNet(nn.Module):
         pixel_max: float = 1.0,
         cells: Mapping[int, CellFactory] | None = None,
         channels_last: bool = True,
+        head: str = "direct",
+        motion: bool = False,
     ) -> None:
         super().__init__()
+        self.head = check_head(head)
         a_sizes = tuple(stack_sizes)
         r_sizes = tuple(r_stack_sizes) if r_stack_sizes is not None else a_sizes
         n = len(a_sizes)
@@ -108,22 +111,35 @@ class PredNet(nn.Module):
             in_channels = 2 * a_sizes[layer] + top_down
             self.cells.append(factory(in_channels, r_sizes[layer], r_filter_sizes[layer], size))
             k = ahat_filter_sizes[layer]
-            self.ahat_convs.append(nn.Conv2d(r_sizes[layer], a_sizes[layer], k, padding=k // 2))
+            if layer == 0 and head == "evidential":
+                if a_sizes[0] != 2:
+                    raise ValueError(
+                        f"the evidential head predicts 2 mass channels, stack_sizes[0] = {a_sizes[0]}"
+                    )
+                self.ahat_convs.append(EvidentialHead(r_sizes[0], k))
+            else:
+                self.ahat_convs.append(nn.Conv2d(r_sizes[layer], a_sizes[layer], k, padding=k // 2))
             if layer < n - 1:
                 k = a_filter_sizes[layer]
                 self.a_convs.append(nn.Conv2d(2 * a_sizes[layer], a_sizes[layer + 1], k, padding=k // 2))
         for conv in (*self.ahat_convs, *self.a_convs):
+            if isinstance(conv, EvidentialHead):
+                continue
             # Zero biases, as in Lotter et al.'s Keras PredNet: with PyTorch's default uniform bias the
             # small Â_0 pre-activations often start negative everywhere, so ReLU kills the whole output
             # and every layer-0 parameter gets no gradient.
             nn.init.zeros_(conv.bias)
+        # the top layer's state sees the coarsest, widest view: it estimates the grid's motion
+        self.motion = GlobalMotion(r_sizes[-1]) if check_motion(motion, head) else None
         self.formats = [
             _layer_format(channels_last, cell, (height >> layer) * (width >> layer))
             for layer, cell in enumerate(self.cells)
         ]
         for layer, layout in enumerate(self.formats):
             if layout is torch.channels_last:
-                convs = [self.cells[layer].gates, self.ahat_convs[layer], *self.a_convs[layer : layer + 1]]
+                ahat = self.ahat_convs[layer]
+                ahat = ahat.conv if isinstance(ahat, EvidentialHead) else ahat
+                convs = [self.cells[layer].gates, ahat, *self.a_convs[layer : layer + 1]]
                 for conv in convs:
                     conv.weight.data = conv.weight.data.contiguous(memory_format=layout)
 
@@ -174,7 +190,14 @@ class PredNet(nn.Module):
                 states[layer] = self.cells[layer](x, states[layer])
             target = frames[:, t].contiguous(memory_format=layouts[0]) if t < n_context else predictions[-1]
             for layer in range(self.n_layers):
-                ahat = F.relu(self.ahat_convs[layer](states[layer].h))
+                if layer == 0 and self.head == "evidential":
+                    last = self._last_grid(frames, predictions, t, n_context)
+                    if self.motion is not None:
+                        last = GlobalMotion.warp(last, self.motion(states[-1].h))
+                    ahat = self.ahat_convs[0](states[0].h, last)
+                    ahat = ahat.to(target.dtype).contiguous(memory_format=layouts[0])
+                else:
+                    ahat = F.relu(self.ahat_convs[layer](states[layer].h))
                 if layer == 0:
                     ahat = ahat.clamp(max=self.pixel_max)
                     predictions.append(ahat)
@@ -190,6 +213,13 @@ class PredNet(nn.Module):
         if return_errors:
             return out, torch.stack(mean_errors, dim=1)
         return out
+
+    @staticmethod
+    def _last_grid(frames: Tensor, predictions: list[Tensor], t: int, n_context: int) -> Tensor:
+        """The latest grid known before step t: frame t − 1 in context, else prediction t − 1 (0: vacuous)."""
+        if t == 0:
+            return torch.zeros_like(frames[:, 0])
+        return frames[:, t - 1] if t - 1 < n_context else predictions[t - 1]
 
 
 def _attention_channels(fraction: float, channels: int, name: str) -> int:
@@ -209,14 +239,21 @@ def _cells_at(
     return {layer: make(layer) for layer in chosen}
 
 
-@register_model
+QUICK_STACKS = {"stack_sizes": [2, 16, 32, 64]}
+CPU_STACKS = {"stack_sizes": [2, 16, 32, 64], "r_stack_sizes": [16, 16, 32, 64], "head": "evidential"}
+PREDNET_PRESETS = {"quick": QUICK_STACKS, "cpu": CPU_STACKS}
+"""Training-preset sizes: about 1/3 of the paper's widths (attention keeps d_k = d_v = 0.25 × channels and
+4 heads); ``cpu`` widens R_0 to 16 channels, which feed its evidential head."""
+
+
+@register_model(presets=PREDNET_PRESETS)
 def prednet(**options: Any) -> PredNet:
     """PredNet at the paper's configuration; keywords are those of ``PredNet`` (stack and filter sizes,
     ``input_size``, ``pixel_max``). 6,912,766 parameters at the defaults."""
     return PredNet(**options)
 
 
-@register_model
+@register_model(presets=PREDNET_PRESETS)
 def prednet_taa(
     *,
     attention_layers: Sequence[int] = (3,),
@@ -253,7 +290,7 @@ def prednet_taa(
     return PredNet(cells=_cells_at(attention_layers, len(r_sizes), make), **options)
 
 
-@register_model
+@register_model(presets=PREDNET_PRESETS)
 def prednet_saa(
     *,
     attention_layers: Sequence[int] = (2, 3),

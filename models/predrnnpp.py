@@ -41,6 +41,7 @@ import torch.nn.functional as F
 
 from models._registry import register_model
 from models.convlstm import check_frames, rollout
+from models.layers import EvidentialHead, GlobalMotion, check_head, check_motion
 
 CausalState = tuple[torch.Tensor, torch.Tensor]  # (H, C) of one layer
 
@@ -137,8 +138,12 @@ class PredRNNPlusPlus(nn.Module):
         kernel_size: int = 5,
         patch_size: int = 4,
         forget_bias: float = 1.0,
+        head: str = "direct",
+        motion: bool = False,
     ):
         super().__init__()
+        self.evidential = check_head(head) == "evidential"
+        self.motion = GlobalMotion(hidden[-1]) if check_motion(motion, head) else None
         hidden = tuple(hidden)
         if len(hidden) < 2:
             raise ValueError("PredRNN++ needs at least two layers (the GHU sits between the first two)")
@@ -154,7 +159,10 @@ class PredRNNPlusPlus(nn.Module):
             for a, b, m in zip(inputs, hidden, memories, strict=True)
         )
         self.highway = GradientHighwayUnit(in_channels=hidden[0], hidden=hidden[0], kernel_size=kernel_size)
-        self.head = nn.Conv2d(hidden[-1], patched, 1)
+        if self.evidential:
+            self.head = EvidentialHead(hidden[-1], 1, scale=patch_size)
+        else:
+            self.head = nn.Conv2d(hidden[-1], patched, 1)
 
     def step(self, x: torch.Tensor, state: tuple | None) -> tuple[torch.Tensor, tuple]:
         """Predict the next grid from grid ``x``; state = (per-layer (H, C), M, Z), None for zeros."""
@@ -167,6 +175,9 @@ class PredRNNPlusPlus(nn.Module):
             if k == 0:
                 z = self.highway(h, z)
                 h = z
+        if self.evidential:
+            previous = x if self.motion is None else GlobalMotion.warp(x, self.motion(h))
+            return self.head(h, previous), (new_layers, memory, z)
         out = torch.sigmoid(depth_to_space(self.head(h), self.patch_size))
         return out, (new_layers, memory, z)
 
@@ -176,7 +187,9 @@ class PredRNNPlusPlus(nn.Module):
         return rollout(self.step, frames, n_context)
 
 
-@register_model
+@register_model(
+    presets={"quick": {"hidden": [16, 16, 16, 16]}, "cpu": {"hidden": [16, 16, 16, 16], "head": "evidential"}}
+)
 def predrnnpp(**overrides: Any) -> PredRNNPlusPlus:
     """PredRNN++ at the paper's configuration (4 × 64 causal LSTMs, 5×5, patch 4), with overrides."""
     return PredRNNPlusPlus(**overrides)

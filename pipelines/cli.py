@@ -7,6 +7,8 @@ from pathlib import Path
 
 import typer
 
+DEFAULT_BASELINES = ("persistence", "ego_persistence", "flow")  # = pipelines.evaluate's (torch-free import)
+
 app = typer.Typer(
     name="train-models",
     help="Train environment-prediction models on gridgen shards and report the paper's metrics.",
@@ -27,8 +29,15 @@ def fit(
     model: str = typer.Option(None, "--model", help="Registered model name (see `train-models models`)."),
     out: Path = typer.Option(..., "--out", help="Run folder: config, logs, checkpoints, final weights."),
     config: Path = typer.Option(None, "--config", help="TOML file of TrainConfig keys."),
-    preset: str = typer.Option("reference", "--preset", help="reference (100 epochs) | paper (200) | quick."),
+    preset: str = typer.Option(
+        "reference",
+        "--preset",
+        help="reference (100 epochs) | paper (200) | cpu (beats persistence on a CPU) | quick.",
+    ),
     resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoints/last.pt."),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Replace the run already in OUT (else refused)."
+    ),
     overrides: list[str] = typer.Argument(
         None, help="key=value overrides, e.g. epochs=10 model_kwargs.heads=2"
     ),
@@ -44,6 +53,8 @@ def fit(
 
     options = {"data": data, "model": model, "out": str(out)}
     try:
+        if resume and overwrite:
+            raise TrainConfigError("--resume continues the run in OUT, --overwrite replaces it: choose one")
         if resume:
             if config is not None or preset != "reference":
                 raise TrainConfigError("--resume reads OUT/config.toml; do not pass --config or --preset")
@@ -52,7 +63,7 @@ def fit(
             cfg = load_train_config(
                 config, overrides, preset=preset, base={k: v for k, v in options.items() if v is not None}
             )
-        run = train(cfg, resume=resume)
+        run = train(cfg, resume=resume, overwrite=overwrite)
     except (TrainConfigError, TrainingDiverged, FileNotFoundError) as exc:
         _fail(exc)
     typer.echo(f"trained {cfg.model}: {run / 'model.safetensors'}")
@@ -60,15 +71,18 @@ def fit(
 
 @app.command(rich_help_panel="Training")
 def models() -> None:
-    """List the registered model names."""
+    """List the registered models; baselines (nothing to train) are marked."""
     import models as zoo
 
-    typer.echo("\n".join(zoo.names()))
+    for name in zoo.names():
+        entry = zoo.info(name)
+        facts = ["baseline"] * entry.baseline + ["uses future poses"] * entry.uses_poses
+        typer.echo(f"{name}  {', '.join(facts)}".rstrip())
 
 
 @app.command(rich_help_panel="Training")
 def config(
-    preset: str = typer.Option("reference", "--preset", help="reference | paper | quick."),
+    preset: str = typer.Option("reference", "--preset", help="reference | paper | cpu | quick."),
     config_file: Path = typer.Option(None, "--config", help="TOML file of TrainConfig keys."),
     overrides: list[str] = typer.Argument(None, help="key=value overrides."),
 ) -> None:
@@ -84,11 +98,22 @@ def config(
 @app.command(rich_help_panel="Evaluation")
 def evaluate(
     checkpoint: Path = typer.Option(
-        ..., "--checkpoint", help="Run folder, best.pt/last.pt or model.safetensors."
+        None, "--checkpoint", help="Run folder, best.pt/last.pt or model.safetensors of a trained model."
+    ),
+    model: str = typer.Option(
+        None, "--model", help="A baseline to score instead (persistence, ego_persistence, flow): no training."
     ),
     data: str = typer.Option(..., "--data", help="Folder (or file) of shards."),
     out: Path = typer.Option(
         None, "--out", help="Report folder (default: RUN/report of the checkpoint's run)."
+    ),
+    preset: str = typer.Option(
+        "reference", "--preset", help="With --model: the preset whose windows to score (e.g. cpu's crop)."
+    ),
+    baselines: str = typer.Option(
+        ",".join(DEFAULT_BASELINES),
+        "--baselines",
+        help="Baselines scored beside the model ('none' for none).",
     ),
     split: str = typer.Option(
         "test", "--split", help="test | val | train | all (split from the run's config)."
@@ -102,15 +127,27 @@ def evaluate(
         "--similarity",
         help="Image Similarity mode: reference | absent_free (see pipelines.metrics).",
     ),
+    overrides: list[str] = typer.Argument(
+        None, help="key=value settings of the windows, as for fit (e.g. test_logs=[...] crop=64)."
+    ),
 ) -> None:
-    """MSE, Image Similarity and MOBBM (mean ± 95 % CI), at the training horizon and per frame."""
+    """MSE, Image Similarity and MOBBM (mean ± 95 % CI) of a model and the baselines, on the same windows."""
+    from pipelines.evaluate import compare as run_compare
     from pipelines.evaluate import evaluate as run_evaluate
+    from pipelines.train import TrainConfigError
 
+    chosen = (
+        [] if baselines.strip().lower() == "none" else [b.strip() for b in baselines.split(",") if b.strip()]
+    )
     try:
         report = run_evaluate(
             checkpoint,
             data,
             out,
+            model=model,
+            overrides=overrides or None,
+            preset=preset,
+            baselines=chosen,
             split=split,
             horizon=horizon,
             batch_size=batch_size,
@@ -118,22 +155,25 @@ def evaluate(
             device=device,
             similarity=similarity,
         )
-    except (ValueError, FileNotFoundError) as exc:
+        table = run_compare([report])
+    except (ValueError, KeyError, FileNotFoundError, TrainConfigError) as exc:
         _fail(exc)
+    typer.echo(table, nl=False)
     typer.echo(f"wrote {report}")
 
 
 @app.command(rich_help_panel="Evaluation")
 def compare(
     runs: list[Path] = typer.Argument(..., help="Run folders or report folders (containing metrics.json)."),
-    out: Path = typer.Option(None, "--out", help="Write OUT.md and OUT.csv."),
+    out: Path = typer.Option(None, "--out", help="Write OUT.md, OUT.csv and OUT_horizon.png."),
 ) -> None:
-    """Print the paper's table (model, #params, IS, MSE, ± 95 % CI) for several evaluated runs."""
+    """Print the results table (models and baselines, IS/MSE/MOBBM ± 95 % CI) and the standings against
+    persistence for several evaluated runs."""
     from pipelines.evaluate import compare as run_compare
 
     try:
-        typer.echo(run_compare(runs, out))
-    except (ValueError, FileNotFoundError) as exc:
+        typer.echo(run_compare(runs, out), nl=False)
+    except (ValueError, KeyError, FileNotFoundError) as exc:
         _fail(exc)
 
 

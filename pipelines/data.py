@@ -113,6 +113,9 @@ class GridSequences(Dataset):
         split: str = "all",
         split_spec: SplitSpec | None = None,
         with_boxes: bool = False,
+        with_poses: bool = False,
+        crop: int = 0,
+        pool: int = 1,
     ) -> None:
         if window < 1:
             raise ValueError(f"window must be >= 1, got {window}")
@@ -124,9 +127,23 @@ class GridSequences(Dataset):
             raise ValueError(f"stride must be >= 1, got {self.stride}")
         self.split = split
         self.with_boxes = with_boxes
+        self.with_poses = with_poses
         shards = [Shard(p) for p in resolve_shards(source)]
         check_same_grid(shards)
         self.grid = {k: shards[0].attrs[k] for k in GRID_KEYS} if shards else {}
+        self.crop, self.pool = crop, pool
+        if pool < 1 or (self.grid and int(self.grid["grid_size"]) % pool):
+            raise ValueError(
+                f"pool = {pool} must be >= 1 and divide the grid size {self.grid.get('grid_size')}"
+            )
+        if self.grid and pool > 1:
+            self.grid["grid_size"] = int(self.grid["grid_size"]) // pool
+            self.grid["resolution_m"] = float(self.grid["resolution_m"]) * pool
+        if crop:
+            size = int(self.grid.get("grid_size", crop))
+            if crop < 1 or crop > size or (size - crop) % 2:
+                raise ValueError(f"crop = {crop} must be in 1 … {size} with {size} − crop even")
+            self.grid["grid_size"] = crop
         if split != "all":
             chosen = set((split_spec or SplitSpec()).assign([s.log_name for s in shards])[split])
             shards = [s for s in shards if s.log_name in chosen]
@@ -167,13 +184,21 @@ class GridSequences(Dataset):
         i, start = (int(v) for v in self._index[idx])
         shard = self._shard(i)
         stop = start + self.window
+        masses = shard.masses(start, stop)
+        if self.pool > 1:
+            masses = coarsen(masses, self.pool)
+        if self.crop:
+            lo = (masses.shape[-1] - self.crop) // 2
+            masses = masses[..., lo : lo + self.crop, lo : lo + self.crop]
         item: dict[str, Any] = {
-            "frames": torch.from_numpy(dequantize_masses(shard.masses(start, stop))),
+            "frames": torch.from_numpy(dequantize_masses(np.ascontiguousarray(masses))),
             "log": shard.log_name,
             "start": start,
         }
         if self.with_boxes:
             item["boxes"] = self._window_boxes(i, start, stop)
+        if self.with_poses:
+            item["poses"] = torch.from_numpy(np.asarray(shard.file["poses"][start:stop], dtype=np.float64))
         return item
 
     def _window_boxes(self, i: int, start: int, stop: int) -> np.ndarray:
@@ -183,6 +208,21 @@ class GridSequences(Dataset):
         rows = table[(table["frame"] >= start) & (table["frame"] < stop)].copy()
         rows["frame"] -= start
         return rows
+
+
+def coarsen(masses: np.ndarray, factor: int) -> np.ndarray:
+    """(…, 2, H, W) masses → (…, 2, H/f, W/f): m_O the most occupied fine cell's, m_F the least free one's.
+
+    A coarse cell is as occupied as its most occupied part and as free as its least free part (the usual
+    conservative occupancy pyramid). The result is a valid mass: the cell with the largest m_O has
+    m_F ≤ 1 − m_O, so the smallest m_F is too. Works on the shards' uint8 masses exactly.
+    """
+    *lead, two, h, w = masses.shape
+    blocks = masses.reshape(*lead, two, h // factor, factor, w // factor, factor)
+    return np.stack(
+        [blocks[..., 0, :, :, :, :].max(axis=(-3, -1)), blocks[..., 1, :, :, :, :].min(axis=(-3, -1))],
+        axis=-3,
+    )
 
 
 def _fresh(shard: Shard) -> Shard:
@@ -215,6 +255,8 @@ def collate_windows(batch: list[dict[str, Any]]) -> dict[str, Any]:
     }
     if "boxes" in batch[0]:
         out["boxes"] = [b["boxes"] for b in batch]
+    if "poses" in batch[0]:
+        out["poses"] = torch.stack([b["poses"] for b in batch])
     return out
 
 

@@ -14,6 +14,7 @@ horizon (the first ``window − n_context`` predicted frames), the mean and CI o
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,12 +22,52 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+import models
 from pipelines import metrics
 from pipelines.data import GridSequences, collate_windows
 from pipelines.predict import resolve_device
-from pipelines.train import TrainConfig, apply_settings, load_trained, make_split
+from pipelines.train import (
+    TrainConfig,
+    apply_settings,
+    load_train_config,
+    load_trained,
+    make_split,
+    parse_override,
+)
 
-METRICS = ("mse", "image_similarity", "mobbm")
+DEFAULT_BASELINES = ("persistence", "ego_persistence", "flow")
+"""Scored beside every evaluated model on the same windows, unless ``baselines=()``."""
+
+
+@dataclass
+class Predictor:
+    """A model ready to score: the module, its registry entry, and where its weights came from."""
+
+    name: str
+    module: torch.nn.Module
+    baseline: bool
+    uses_poses: bool
+    n_params: int
+    checkpoint: str | None = None
+
+    @classmethod
+    def baseline_named(cls, name: str) -> Predictor:
+        """A registered baseline (no weights to load); a one-line error for a learned model."""
+        try:
+            entry = models.info(name)
+        except KeyError as exc:
+            raise ValueError(exc.args[0]) from None
+        if not entry.baseline:
+            raise ValueError(f"model {name!r} is learned: evaluate it with --checkpoint RUN after `fit`")
+        return cls(name, models.build(name).eval(), True, entry.uses_poses, 0)
+
+    @torch.no_grad()
+    def predict(self, batch: dict[str, Any], n_context: int, resolution_m: float, device: torch.device):
+        """The predicted pignistic P (B, horizon, H, W) past the context of a collated batch."""
+        frames = batch["frames"].to(device)
+        extra = {"poses": batch["poses"], "resolution_m": resolution_m} if self.uses_poses else {}
+        predicted = self.module(frames, n_context, **extra)[:, n_context:]
+        return metrics.pignistic(predicted.float().clamp(0, 1).cpu().numpy())
 
 
 def _run_config(info: dict[str, Any]) -> TrainConfig:
@@ -45,43 +86,58 @@ def frame_period_s(dataset: GridSequences) -> float:
     return float(np.median(np.diff(t))) * 1e-9 if len(t) > 1 else metrics.FRAME_PERIOD_S
 
 
-@torch.no_grad()
+@dataclass
+class Scores:
+    """Per-window, per-predicted-frame MSE and IS (n_windows, horizon) and MOBBM ratios per horizon."""
+
+    mse: list[np.ndarray] = field(default_factory=list)
+    similarity: list[np.ndarray] = field(default_factory=list)
+    mobbm: list[list[np.ndarray]] = field(default_factory=list)
+
+    def add(
+        self, p_pred: np.ndarray, p_true: np.ndarray, boxes: list[Any], n_context: int, res: float, mode: str
+    ):
+        """Score one batch of predictions against the truth."""
+        self.mse.append(metrics.mse_per_frame(p_pred, p_true))
+        self.similarity.append(metrics.image_similarity(p_pred, p_true, mode))
+        horizon = p_pred.shape[1]
+        if not self.mobbm:
+            self.mobbm = [[] for _ in range(horizon)]
+        for b, table in enumerate(boxes):
+            per_frame = metrics.boxes_by_frame(table, range(n_context, n_context + horizon))
+            for h, ratios in enumerate(metrics.mobbm(p_pred[b], p_true[b], per_frame, res)):
+                self.mobbm[h].append(ratios)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+        mobbm = [np.concatenate(c) if c else np.zeros(0) for c in self.mobbm]
+        return np.concatenate(self.mse), np.concatenate(self.similarity), mobbm
+
+
 def score_windows(
-    model: torch.nn.Module,
+    predictors: Sequence[Predictor],
     loader: DataLoader,
     n_context: int,
     resolution_m: float,
     device: torch.device,
     similarity: str,
-) -> tuple[np.ndarray, np.ndarray, list[list[np.ndarray]], dict[str, np.ndarray]]:
-    """Per-window, per-predicted-frame MSE and IS (n_windows, horizon), MOBBM ratios per horizon, examples."""
-    mse_rows, is_rows = [], []
-    mobbm_cols: list[list[np.ndarray]] = []
-    example: dict[str, np.ndarray] = {}
+) -> tuple[dict[str, Scores], dict[str, np.ndarray]]:
+    """Every predictor on the same windows: {name: Scores}, and the pictures of the first window."""
+    scores = {p.name: Scores() for p in predictors}
+    example: dict[str, Any] = {}
     for batch in loader:
-        frames = batch["frames"].to(device)
-        predicted = model(frames, n_context)[:, n_context:].float().clamp(0, 1).cpu().numpy()
-        truth = batch["frames"][:, n_context:].numpy()
-        p_pred, p_true = metrics.pignistic(predicted), metrics.pignistic(truth)
-        mse_rows.append(metrics.mse_per_frame(p_pred, p_true))
-        is_rows.append(metrics.image_similarity(p_pred, p_true, similarity))
-        horizon = p_pred.shape[1]
-        if not mobbm_cols:
-            mobbm_cols = [[] for _ in range(horizon)]
-        for b, boxes in enumerate(batch["boxes"]):
-            per_frame = metrics.boxes_by_frame(boxes, range(n_context, n_context + horizon))
-            for h, ratios in enumerate(metrics.mobbm(p_pred[b], p_true[b], per_frame, resolution_m)):
-                mobbm_cols[h].append(ratios)
+        p_true = metrics.pignistic(batch["frames"][:, n_context:].numpy())
+        predicted = {p.name: p.predict(batch, n_context, resolution_m, device) for p in predictors}
+        for name, p_pred in predicted.items():
+            scores[name].add(p_pred, p_true, batch["boxes"], n_context, resolution_m, similarity)
         if not example:
             example = {
                 "context": metrics.pignistic(batch["frames"][0, :n_context].numpy()),
                 "truth": p_true[0],
-                "predicted": p_pred[0],
+                "predicted": {name: p[0] for name, p in predicted.items()},
                 "log": np.array(batch["log"][0]),
                 "start": np.array(int(batch["start"][0])),
             }
-    mobbm = [np.concatenate(c) if c else np.zeros(0) for c in mobbm_cols]
-    return np.concatenate(mse_rows), np.concatenate(is_rows), mobbm, example
+    return scores, example
 
 
 def summarize_scores(
@@ -120,11 +176,44 @@ def default_report_dir(checkpoint: str | Path) -> Path:
     return (run.parent if run.name == "checkpoints" else run) / "report"
 
 
+def load_predictor(
+    checkpoint: str | Path | None,
+    model: str | None,
+    overrides: Sequence[str] | dict[str, Any] | None = None,
+    preset: str = "reference",
+) -> tuple[Predictor, TrainConfig, dict[str, Any]]:
+    """(predictor, the configuration its windows follow, extra report facts) for a checkpoint or a baseline.
+
+    A checkpoint brings its run's configuration (split, context, crop); a baseline takes the preset's and
+    the overrides, so ``evaluate --model persistence test_logs=[...]`` scores the windows a run would.
+    """
+    if (checkpoint is None) == (model is None):
+        raise ValueError("give either --checkpoint RUN (a trained model) or --model NAME (a baseline)")
+    if checkpoint is None:
+        predictor = Predictor.baseline_named(model)
+        config = load_train_config(None, overrides, preset=preset)  # only its window settings matter
+        return predictor, config, {}
+    module, info = load_trained(checkpoint)
+    entry = models.info(info["model_name"])
+    predictor = Predictor(
+        info["model_name"], module, entry.baseline, entry.uses_poses, info["n_params"], info["path"]
+    )
+    config = _run_config(info)
+    if overrides:
+        pairs = dict(parse_override(o) for o in overrides) if not isinstance(overrides, dict) else overrides
+        config = apply_settings(config, pairs, "override").validate()
+    return predictor, config, {"train_seconds": info.get("train_seconds")}
+
+
 def evaluate(
-    checkpoint: str | Path,
+    checkpoint: str | Path | None,
     data: str | Path,
     out: str | Path | None = None,
     *,
+    model: str | None = None,
+    overrides: Sequence[str] | dict[str, Any] | None = None,
+    preset: str = "reference",
+    baselines: Sequence[str] = DEFAULT_BASELINES,
     split: str = "test",
     horizon: int = 25,
     batch_size: int = 4,
@@ -133,18 +222,33 @@ def evaluate(
     similarity: str = "reference",
     num_workers: int = 0,
 ) -> Path:
-    """Score the model of ``checkpoint`` on ``data`` and write the report folder (default RUN/report)."""
+    """Score a trained model (``checkpoint``) or a baseline (``model``), and ``baselines`` beside it, on
+    the same windows of ``data``; write the report folder (default RUN/report)."""
     if horizon < 1 or batch_size < 1 or max_windows < 0:
         raise ValueError("horizon and batch_size must be >= 1, max_windows >= 0")
-    model, info = load_trained(checkpoint)
-    config = _run_config(info)
+    main, config, facts = load_predictor(checkpoint, model, overrides, preset)
+    if out is None and checkpoint is None:
+        raise ValueError("--out is needed when evaluating a baseline (there is no run folder)")
+    extra = [Predictor.baseline_named(b) for b in baselines if b != main.name]
+    predictors = [main, *extra]
     dev = resolve_device(device)
-    model.to(dev)
+    for p in predictors:
+        p.module.to(dev)
     n_context = config.n_context
     window = n_context + horizon
     everything = GridSequences(data, window=window)
     spec = make_split(config, everything.log_names)
-    dataset = GridSequences(data, window=window, stride=window, split=split, split_spec=spec, with_boxes=True)
+    dataset = GridSequences(
+        data,
+        window=window,
+        stride=window,
+        split=split,
+        split_spec=spec,
+        with_boxes=True,
+        with_poses=any(p.uses_poses for p in predictors),
+        crop=config.crop,
+        pool=config.pool,
+    )
     if len(dataset) == 0:
         raise ValueError(f"{data}: no {split} windows of {window} frames (logs: {everything.log_names})")
     indices = list(range(len(dataset) if max_windows == 0 else min(max_windows, len(dataset))))
@@ -153,25 +257,35 @@ def evaluate(
     )
     resolution = float(dataset.grid["resolution_m"])
     period = frame_period_s(dataset)
-    mse, sim, mob, example = score_windows(model, loader, n_context, resolution, dev, similarity)
-    per_horizon, training = summarize_scores(mse, sim, mob, config.window - n_context, period)
+    scores, example = score_windows(predictors, loader, n_context, resolution, dev, similarity)
+    per_model, summaries = {}, {}
+    for p in predictors:
+        per_model[p.name], training = summarize_scores(
+            *scores[p.name].arrays(), config.window - n_context, period
+        )
+        summaries[p.name] = {"n_params": p.n_params, "baseline": p.baseline, "training_horizon": training}
     meta = {
-        "model": info["model_name"],
-        "model_kwargs": info.get("model_kwargs", {}),
-        "n_params": info["n_params"],
-        "checkpoint": info["path"],
+        "model": main.name,
+        "model_kwargs": config.model_kwargs if checkpoint is not None else {},
+        "n_params": main.n_params,
+        "checkpoint": main.checkpoint,
         "data": str(data),
         "split": split,
         "logs": sorted({dataset.window_at(i)[0] for i in indices}),
         "n_windows": len(indices),
         "n_context": n_context,
+        "crop": config.crop,
+        "pool": config.pool,
+        "grid_size": int(dataset.grid["grid_size"]),
         "horizon_frames": horizon,
         "frame_period_s": period,
         "similarity_mode": similarity,
-        "training_horizon": training,
+        "training_horizon": summaries[main.name]["training_horizon"],
+        "models": summaries,
+        **{k: v for k, v in facts.items() if v is not None},
     }
     out = Path(out) if out is not None else default_report_dir(checkpoint)
-    return write_report(out, {info["model_name"]: per_horizon}, meta, example)
+    return write_report(out, per_model, meta, example)
 
 
 PICTURE_HORIZONS = (1, 5, 10, 15, 20, 25)
@@ -180,18 +294,19 @@ PICTURE_HORIZONS = (1, 5, 10, 15, 20, 25)
 def write_report(
     out: Path, per_horizon: dict[str, Any], meta: dict[str, Any], example: dict[str, Any]
 ) -> Path:
-    """metrics.json, metrics.csv (one row per metric and horizon), horizon.png and pictures.png in ``out``."""
+    """metrics.json, metrics.csv (one row per model, metric and horizon), horizon.png and pictures.png."""
     from pipelines import report
 
     report.write_metrics(out, per_horizon, meta)
     period = meta["frame_period_s"]
     train_s = meta["training_horizon"]["frames"] * period
-    report.plot_horizon(per_horizon, out / "horizon.png", train_horizon_s=train_s)
+    dashed = {name for name, m in meta.get("models", {}).items() if m.get("baseline")}
+    report.plot_horizon(per_horizon, out / "horizon.png", train_horizon_s=train_s, dashed=dashed)
     horizons = [h for h in PICTURE_HORIZONS if h <= meta["horizon_frames"]] or [meta["horizon_frames"]]
     report.picture_grid(
         example["context"],
         example["truth"],
-        {meta["model"]: example["predicted"]},
+        example["predicted"],
         horizons,
         out / "pictures.png",
         period_s=period,
@@ -211,43 +326,160 @@ def find_report(path: str | Path) -> Path:
     raise FileNotFoundError(f"{path}: no metrics.json (run `train-models evaluate` first)")
 
 
-def compare(paths: Sequence[str | Path], out: str | Path | None = None) -> str:
-    """The paper's table (model, #params, IS, MSE ± 95 % CI at the training horizon) as Markdown.
+def report_rows(folder: Path, metrics_: dict[str, Any], meta: dict[str, Any]) -> list[dict[str, Any]]:
+    """One results row per model scored in a report: the training horizon and the last horizon."""
+    summaries = meta.get("models") or {
+        meta["model"]: {
+            "n_params": meta.get("n_params"),
+            "baseline": False,
+            "training_horizon": meta["training_horizon"],
+        }
+    }
+    windows = (
+        tuple(meta.get("logs", ())),
+        meta.get("n_windows"),
+        meta.get("crop", 0),
+        meta.get("pool", 1),
+        meta.get("split"),
+        meta.get("horizon_frames"),
+    )
+    rows = []
+    for name, summary in summaries.items():
+        per_horizon = metrics_.get(name, {})
+        th = summary["training_horizon"]
+        last = {k: _last_horizon(per_horizon.get(k)) for k in ("is", "mse", "mobbm")}
+        rows.append(
+            {
+                "model": name,
+                "folder": folder.name,
+                "windows": windows,
+                "baseline": bool(summary.get("baseline")),
+                "params": summary.get("n_params"),
+                "train_min": meta.get("train_seconds") / 60
+                if name == meta["model"] and meta.get("train_seconds")
+                else None,
+                "train_s": th["frames"] * meta["frame_period_s"],
+                "last_s": _last_seconds(per_horizon),
+                **{f"{k}_train": (_nan(th[k]["mean"]), _nan(th[k]["ci95"])) for k in ("is", "mse", "mobbm")},
+                **{f"{k}_last": last[k] for k in ("is", "mse", "mobbm")},
+            }
+        )
+    return rows
 
-    With ``out`` it is also written to OUT.md and OUT.csv, and the models' MOBBM and IS against the horizon
-    are drawn together in OUT_horizon.png. Rows are labelled with the model name, and the
-    report folder's name when two reports share a model.
+
+def _last_horizon(summary: dict[str, Any] | None) -> tuple[float, float]:
+    if not summary or not summary.get("mean"):
+        return (float("nan"), float("nan"))
+    return _nan(summary["mean"][-1]), _nan(summary["ci95"][-1])
+
+
+def _last_seconds(per_horizon: dict[str, Any]) -> float:
+    for summary in per_horizon.values():
+        if summary.get("horizon_s"):
+            return float(summary["horizon_s"][-1])
+    return float("nan")
+
+
+def compare(paths: Sequence[str | Path], out: str | Path | None = None) -> str:
+    """The results table of several reports (models and their baselines) and the standings against
+    ``persistence``, as Markdown.
+
+    Every learned model's row; a baseline once per distinct set of windows (labelled with the report
+    folder when two reports scored different windows). With ``out`` the table also goes to OUT.md and
+    OUT.csv and the models' MOBBM and IS against the horizon to OUT_horizon.png (baselines dashed).
     """
     from pipelines import report
 
+    rows, curves, dashed, seen = [], {}, set(), {}
     loaded = []
     for path in paths:
         found = find_report(path)
-        metrics, meta = report.read_metrics(found)
-        loaded.append((found.parent, metrics, meta))
-    models_seen = [meta["model"] for _, _, meta in loaded]
-    rows = []
-    curves = {}
-    for folder, metrics, meta in loaded:
-        label = meta["model"] if models_seen.count(meta["model"]) == 1 else f"{meta['model']} ({folder.name})"
-        curves[label] = next(iter(metrics.values())) if len(metrics) == 1 else metrics.get(meta["model"], {})
-        th = meta["training_horizon"]
-        rows.append(
-            {
-                "model": label,
-                "params": meta.get("n_params"),
-                "is": (_nan(th["is"]["mean"]), _nan(th["is"]["ci95"])),
-                "mse": (_nan(th["mse"]["mean"]), _nan(th["mse"]["ci95"])),
-            }
-        )
-    markdown, table_csv = report.compare_table(rows)
+        metrics_, meta = report.read_metrics(found)
+        loaded.append((found.parent, metrics_, meta))
+    learned = [
+        r["model"] for folder, m, meta in loaded for r in report_rows(folder, m, meta) if not r["baseline"]
+    ]
+    for folder, metrics_, meta in loaded:
+        for row in report_rows(folder, metrics_, meta):
+            key = (row["model"], row["windows"])
+            if row["baseline"] and key in seen:
+                continue
+            seen[key] = True
+            label = row["model"]
+            if (not row["baseline"] and learned.count(label) > 1) or (
+                row["baseline"] and sum(k[0] == label for k in seen) > 1
+            ):
+                label = f"{label} ({folder.name})"
+            row["label"] = label
+            rows.append(row)
+            curves[label] = metrics_.get(row["model"], {})
+            if row["baseline"]:
+                dashed.add(label)
+    rows.sort(key=lambda r: r["baseline"])
+    markdown, table_csv = report.results_table(rows)
+    markdown += "\n" + "\n".join(standings(rows)) + "\n"
     if out is not None:
         out = Path(out)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.with_suffix(".md").write_text(markdown)
         out.with_suffix(".csv").write_text(table_csv)
-        report.plot_horizon(curves, out.with_name(out.name + "_horizon.png"))
+        train_s = rows[0]["train_s"] if rows else None
+        report.plot_horizon(
+            curves, out.with_name(out.name + "_horizon.png"), train_horizon_s=train_s, dashed=dashed
+        )
     return markdown
+
+
+def standings(rows: Sequence[dict[str, Any]], against: str = "persistence") -> list[str]:
+    """One line per learned model: better / worse / not separable from ``against`` on each metric.
+
+    "better" and "worse" need non-overlapping 95 % intervals; MOBBM counts as better when closer to 1.
+    """
+    reference = {r["windows"]: r for r in rows if r["model"] == against}
+    if not reference:
+        return [f"(no {against} baseline in these reports: evaluate with its default baselines to rank)"]
+    lines = []
+    for row in rows:
+        if row["baseline"]:
+            continue
+        ref = reference.get(row["windows"])
+        if ref is None:
+            lines.append(f"{row['label']}: no {against} scored on the same windows")
+            continue
+        parts = []
+        for key, name in (
+            ("is_train", "IS"),
+            ("mse_train", "MSE"),
+            ("mobbm_train", "MOBBM"),
+            ("is_last", "IS"),
+            ("mse_last", "MSE"),
+            ("mobbm_last", "MOBBM"),
+        ):
+            when = f"{row['train_s']:g} s" if key.endswith("train") else f"{row['last_s']:g} s"
+            verdict = compare_intervals(row[key], ref[key], closer_to=1.0 if name == "MOBBM" else None)
+            parts.append(f"{name} {when} {verdict}")
+        lines.append(f"{row['label']} vs {against}: " + ", ".join(parts))
+    return lines
+
+
+def compare_intervals(a: tuple[float, float], b: tuple[float, float], closer_to: float | None = None) -> str:
+    """ "better" / "worse" when the 95 % intervals of a and b do not overlap (lower is better, or closer to
+    ``closer_to``), "tied" when they overlap, "n/a" when either is missing."""
+    (ma, ca), (mb, cb) = a, b
+    if not (np.isfinite(ma) and np.isfinite(mb)):
+        return "n/a"
+    ca, cb = (c if np.isfinite(c) else 0.0 for c in (ca, cb))
+    if closer_to is not None:
+        da, db = abs(ma - closer_to), abs(mb - closer_to)
+        if ma - ca <= closer_to <= ma + ca and mb - cb <= closer_to <= mb + cb:
+            return "tied"
+        better = da < db
+    else:
+        better = ma < mb
+    overlap = ma - ca <= mb + cb and mb - cb <= ma + ca
+    if overlap:
+        return "tied"
+    return "better" if better else "worse"
 
 
 def _nan(value: Any) -> float:

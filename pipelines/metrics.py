@@ -10,7 +10,8 @@ MSE
 
 Image Similarity (Birk & Carpin 2006, as in ``BenQLange/Occupancy-Grid-Metrics``)
     Each map is discretised into occupied (P ≥ 0.85), occluded/unknown (0.20 ≤ P < 0.85) and free
-    (P < 0.20); the thresholds are applied to P in float64. For a class c,
+    (P < 0.20); the thresholds are applied to P in float64, P of stored masses being exact
+    (:func:`pignistic`). For a class c,
     ``d(m1, m2, c)`` is the mean, over the class-c cells of m1, of the Manhattan (4-connected) distance
     to the nearest class-c cell of m2, and ``ψ(m1, m2) = Σ_c d(m1, m2, c) + d(m2, m1, c)``; lower is
     better and ψ(a, a) = 0 when a holds all three classes. Modes for a class missing from a map:
@@ -86,17 +87,31 @@ _SEL_OCC, _SEL_UNK, _SEL_FREE = (_lanes(c, 32767, 0) for c in range(3))
 _ONE = np.int16(1)
 
 
+LATTICE = 510  # P of uint8 masses is (255 + u_O − u_F) / 510: a multiple of 1/510
+_SNAP = 1e-4  # in units of 1/510: float32 rounding of u/255 moves P by less than 3e-5 of them
+
+
 def pignistic(masses: Any) -> np.ndarray:
     """P = m_O + ½(1 − m_O − m_F) for (…, 2, H, W) masses (channel 0 = m_O, 1 = m_F), as float64.
 
-    uint8 masses (the shards' storage) are read as value / 255.
+    uint8 masses (the shards' storage, value / 255) give P = (255 + u_O − u_F) / 510 exactly. Float
+    masses within float rounding of that lattice (the shards' masses after ``dequantize_masses``, or a
+    prediction that repeats them) snap to the same values, so a ground truth is classified exactly — P =
+    0.2 is unknown, not free — whichever way it was read, and a perfect prediction scores exactly 0.
+    Values farther than 2e-7 from a lattice point are left as they are.
     """
     raw = np.asarray(masses)
-    m = raw / 255.0 if raw.dtype == np.uint8 else raw.astype(np.float64, copy=False)
-    if m.ndim < 3 or m.shape[-3] != 2:
-        raise ValueError(f"masses must have shape (..., 2, H, W), got {m.shape}")
+    if raw.ndim < 3 or raw.shape[-3] != 2:
+        raise ValueError(f"masses must have shape (..., 2, H, W), got {raw.shape}")
+    if raw.dtype == np.uint8:
+        u = raw.astype(np.int32)
+        return (255 + u[..., 0, :, :] - u[..., 1, :, :]) / float(LATTICE)
+    m = raw.astype(np.float64, copy=False)
     m_o, m_f = m[..., 0, :, :], m[..., 1, :, :]
-    return m_o + 0.5 * (1.0 - m_o - m_f)
+    p = m_o + 0.5 * (1.0 - m_o - m_f)
+    scaled = p * LATTICE
+    nearest = np.rint(scaled)
+    return np.where(np.abs(scaled - nearest) < _SNAP, nearest / LATTICE, p)
 
 
 def _check_shapes(a: np.ndarray, b: np.ndarray) -> None:

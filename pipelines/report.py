@@ -36,6 +36,11 @@ _PAPER_STYLE = {
     "cdna": ("grey", None),
     "predrnn": ("purple", "+"),
 }
+_BASELINE_STYLE = {
+    "persistence": ("black", None),
+    "ego_persistence": ("0.45", None),
+    "flow": ("tab:brown", None),
+}
 _CYCLE = [("tab:blue", "o"), ("tab:brown", "s"), ("tab:pink", "D"), ("tab:olive", "v"), ("tab:cyan", "P")]
 
 
@@ -106,6 +111,8 @@ def read_metrics(path: str | Path) -> tuple[dict, dict]:
 
 def model_style(name: str, index: int) -> tuple[str, str | None]:
     """(colour, marker) for a model: the paper's for its models, a fixed cycle otherwise."""
+    if name.split(" (")[0] in _BASELINE_STYLE:
+        return _BASELINE_STYLE[name.split(" (")[0]]
     key = name.lower().replace("-", "").replace("_", "")
     for part, style in _PAPER_STYLE.items():  # attention variants first: "prednet_taa" is a TAA model
         if part in key:
@@ -118,8 +125,10 @@ def plot_horizon(
     path: str | Path,
     *,
     train_horizon_s: float | None = 1.5,
+    dashed: set[str] | frozenset[str] = frozenset(),
 ) -> Path:
-    """PNG of MOBBM (top) and IS (bottom) against the prediction horizon, mean ± 95 % CI band per model."""
+    """PNG of MOBBM (top) and IS (bottom) against the prediction horizon, mean ± 95 % CI band per model;
+    the models in ``dashed`` (the baselines) are drawn dashed."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -138,7 +147,8 @@ def plot_horizon(
             mean = np.asarray(s["mean"], dtype=float)
             ci = np.asarray(s["ci95"], dtype=float)
             max_h = max(max_h, float(h.max(initial=0.0)))
-            ax.plot(h, mean, color=colour, marker=marker, markersize=5, linewidth=1.4, label=model)
+            style = "--" if model in dashed else "-"
+            ax.plot(h, mean, style, color=colour, marker=marker, markersize=5, linewidth=1.4, label=model)
             band = np.isfinite(ci) & np.isfinite(mean)
             ax.fill_between(h, mean - ci, mean + ci, where=band, color=colour, alpha=0.2, linewidth=0)
     for ax, (_, label) in zip(axes, panels, strict=True):
@@ -332,3 +342,76 @@ def compare_table(rows: Sequence[Mapping[str, Any]], bold: int = 1) -> tuple[str
         cells += [format_sci(mse_m), format_sci(mse_c, 1)]
         writer.writerow([model, "" if params is None else int(params)] + [c.replace("–", "") for c in cells])
     return markdown, buffer.getvalue()
+
+
+RESULT_COLUMNS = (
+    ("is_train", "IS", "train"),
+    ("mse_train", "MSE", "train"),
+    ("mobbm_train", "MOBBM", "train"),
+    ("is_last", "IS", "last"),
+    ("mse_last", "MSE", "last"),
+    ("mobbm_last", "MOBBM", "last"),
+)
+
+
+def _cell(name: str, value: tuple[float, float]) -> str:
+    mean, ci = value
+    if name == "MSE":
+        return f"{format_sci(mean)} ± {format_sci(ci, 1)}"
+    return f"{format_is(mean)} ± {format_is(ci)}"
+
+
+def results_table(rows: Sequence[Mapping[str, Any]]) -> tuple[str, str]:
+    """Models and baselines with IS, MSE and MOBBM (± 95 % CI) over the training horizon and at the last
+    horizon, parameters and training minutes, as (Markdown, CSV). Baselines are in italics; the best
+    value of each column (lowest; MOBBM closest to 1) is bold.
+
+    Each row has 'label' (or 'model'), 'baseline', 'params', 'train_min', 'train_s', 'last_s' and the
+    (mean, ci95) pairs named in :data:`RESULT_COLUMNS`.
+    """
+    if not rows:
+        return "(no reports)\n", ""
+    train_s, last_s = rows[0]["train_s"], rows[0]["last_s"]
+    heads = [
+        f"{n} 0.1–{train_s:g} s" if w == "train" else f"{n} @ {last_s:g} s" for _, n, w in RESULT_COLUMNS
+    ]
+    best = {}
+    for key, name, _ in RESULT_COLUMNS:
+        values = [(abs(r[key][0] - 1.0) if name == "MOBBM" else r[key][0], k) for k, r in enumerate(rows)]
+        finite = [v for v in values if math.isfinite(v[0])]
+        best[key] = min(finite)[1] if len(finite) > 1 else None
+    lines = [
+        "| Model | #(M) | train min | " + " | ".join(heads) + " |",
+        "|:--|--:|--:|" + "--:|" * len(heads),
+    ]
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(
+        ["model", "baseline", "params", "train_min"]
+        + [f"{k}{s}" for k, _, _ in RESULT_COLUMNS for s in ("", "_ci95")]
+    )
+    for k, row in enumerate(rows):
+        label = str(row.get("label", row["model"]))
+        cells = []
+        for key, name, _ in RESULT_COLUMNS:
+            cell = _cell(name, row[key])
+            cells.append(f"**{cell}**" if best[key] == k else cell)
+        minutes = row.get("train_min")
+        shown = f"*{label}*" if row.get("baseline") else label
+        params = "–" if row.get("baseline") else format_params(row.get("params"))
+        lines.append(
+            f"| {shown} | {params} | {'–' if minutes is None else f'{minutes:.1f}'} | "
+            + " | ".join(cells)
+            + " |"
+        )
+        values = [f"{v:.6g}" if math.isfinite(v) else "" for key, _, _ in RESULT_COLUMNS for v in row[key]]
+        writer.writerow(
+            [
+                label,
+                int(bool(row.get("baseline"))),
+                row.get("params") or 0,
+                "" if minutes is None else f"{minutes:.2f}",
+            ]
+            + values
+        )
+    return "\n".join(lines) + "\n", buffer.getvalue()

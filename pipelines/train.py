@@ -58,6 +58,7 @@ import json
 import math
 import os
 import random
+import shutil
 import sys
 import time
 from contextlib import nullcontext
@@ -109,6 +110,8 @@ class TrainConfig:
     split_seed: int = 123
     num_workers: int = 2  # DataLoader workers (0 = load in the training process)
     val_windows: int = 0  # validate on the first N validation windows (0 = all)
+    pool: int = 1  # coarsen grids by this factor first (m_O max, m_F min per block; pipelines.data.coarsen)
+    crop: int = 0  # train and evaluate on the central crop × crop cells of each grid (0 = the whole grid)
     # model
     model: str = "prednet"
     model_kwargs: dict[str, Any] = field(default_factory=dict)  # passed to models.build
@@ -127,6 +130,7 @@ class TrainConfig:
     t5_drop_at: float = 0.75  # fraction of the stage's epochs after which t5_lr_late applies
     adam_betas: list[float] = field(default_factory=lambda: [0.9, 0.98])
     adam_eps: float = 1e-9
+    occupied_weight: float = 1.0  # L1 weight of cells whose target m_O > 0.5 (rare: ~4 % of cells)
     # system
     device: str = "auto"  # auto | cpu | cuda
     precision: str = "auto"  # auto (bf16 on CUDA, fp32 on CPU) | fp32 | bf16
@@ -148,7 +152,16 @@ class TrainConfig:
         _need(math.isclose(sum(self.split_ratios), 1.0), "split_ratios", "must sum to 1")
         _need(self.num_workers >= 0, "num_workers", "must be >= 0")
         _need(self.val_windows >= 0, "val_windows", "must be >= 0")
+        _need(self.crop >= 0, "crop", "must be >= 0")
+        _need(self.pool >= 1, "pool", "must be >= 1")
+        _need(self.occupied_weight > 0, "occupied_weight", "must be > 0")
         _need(self.model in models.names(), "model", f"must be one of {', '.join(models.names())}")
+        _need(
+            not models.info(self.model).baseline,
+            "model",
+            f"{self.model!r} is a baseline with nothing to train: score it with "
+            f"`train-models evaluate --model {self.model} --data DIR --out REPORT`",
+        )
         _need(
             len(self.stages) >= 1
             and all(s in STAGES for s in self.stages)
@@ -200,19 +213,24 @@ PRESETS: dict[str, dict[str, Any]] = {
         "log_every": 5,
         "num_workers": 0,
     },
+    "cpu": {
+        "pool": 2,
+        "epochs": 3,
+        "iterations": 200,
+        "t1_lr": 2e-3,
+        "t1_warmup": 0.01,
+        "t1_decay": 5e-4,
+        "t5_lr": 5e-4,
+        "t5_lr_late": 1e-4,
+        "t5_drop_at": 0.67,
+        "occupied_weight": 2.0,
+        "val_windows": 8,
+        "log_every": 10,
+        "num_workers": 0,
+    },
 }
-"""Named starting points applied before the file and the overrides; "quick" also shrinks the model."""
-
-QUICK_MODEL_KWARGS: dict[str, dict[str, Any]] = {
-    "prednet": {"stack_sizes": [2, 16, 32, 64]},
-    "prednet_taa": {"stack_sizes": [2, 16, 32, 64]},
-    "prednet_saa": {"stack_sizes": [2, 16, 32, 64]},
-    "convlstm": {"channels": [16, 32, 32]},
-    "predrnnpp": {"hidden": [16, 16, 16, 16]},
-    "cdna": {"lstm_channels": [8, 8, 16, 16, 32, 16, 8]},
-}
-"""Smaller models for ``--preset quick`` (about 1/4 of the paper's widths; attention keeps
-d_k = d_v = 0.25 × channels and 4 heads); explicit ``model_kwargs`` win."""
+"""Named starting points applied before the file and the overrides; "quick" and "cpu" also size the model
+(``models.info(name).presets``)."""
 
 
 def _need(condition: bool, key: str, message: str) -> None:
@@ -313,9 +331,9 @@ def load_train_config(
     if overrides:
         pairs = dict(parse_override(o) for o in overrides) if isinstance(overrides, list) else dict(overrides)
         config = apply_settings(config, pairs, "override")
-    if preset == "quick":
-        quick = QUICK_MODEL_KWARGS.get(config.model, {})
-        config = replace(config, model_kwargs={**quick, **config.model_kwargs})
+    sized = models.info(config.model).preset_kwargs(preset) if config.model in models.names() else {}
+    if sized:  # the preset's model sizes (registered with each model); explicit model_kwargs win
+        config = replace(config, model_kwargs={**sized, **config.model_kwargs})
     return config.validate()
 
 
@@ -448,7 +466,16 @@ def stage_loss(
         lam, w = loss_weights(tuple(config.layer_weights), errors.shape[-1], window, n_ctx, errors.device)
         return ((errors * lam).sum(-1) * w).sum(-1).mean()
     predictions = model(frames, window if stage == "t+1" else n_ctx)
-    return 0.5 * (predictions[:, n_ctx:].float() - frames[:, n_ctx:]).abs().mean()
+    return masked_l1(predictions[:, n_ctx:].float(), frames[:, n_ctx:], config.occupied_weight)
+
+
+def masked_l1(predicted: torch.Tensor, target: torch.Tensor, occupied_weight: float = 1.0) -> torch.Tensor:
+    """0.5 · mean |x − x̂|, cells whose target m_O > 0.5 weighted by ``occupied_weight`` (1: the paper's)."""
+    error = (predicted - target).abs()
+    if occupied_weight != 1.0:
+        weights = 1.0 + (occupied_weight - 1.0) * (target[:, :, :1] > 0.5).to(error.dtype)
+        return 0.5 * (error * weights).sum() / (weights.sum() * error.shape[2])
+    return 0.5 * error.mean()
 
 
 @functools.lru_cache(maxsize=16)
@@ -571,6 +598,7 @@ class Trainer:
         if resume and not last.exists():
             raise FileNotFoundError(f"{last}: nothing to resume (no checkpoint yet)")
         self.state = torch.load(last, map_location="cpu", weights_only=False) if resume else None
+        self.train_seconds = float(self.state.get("train_seconds", 0.0)) if self.state else 0.0
         if self.rt.main:
             self.ckpt_dir.mkdir(parents=True, exist_ok=True)
             (self.run / "config.toml").write_text(config.to_toml())
@@ -594,8 +622,10 @@ class Trainer:
         c = self.config
         everything = GridSequences(c.data, window=c.window)
         spec = make_split(c, everything.log_names)
-        train = GridSequences(c.data, window=c.window, stride=1, split="train", split_spec=spec)
-        val = GridSequences(c.data, window=c.window, split="val", split_spec=spec)
+        train = GridSequences(
+            c.data, window=c.window, stride=1, split="train", split_spec=spec, crop=c.crop, pool=c.pool
+        )
+        val = GridSequences(c.data, window=c.window, split="val", split_spec=spec, crop=c.crop, pool=c.pool)
         if len(train) == 0:
             raise TrainConfigError(
                 f"{c.data}: no training windows of {c.window} frames (logs: {everything.log_names})"
@@ -668,8 +698,10 @@ class Trainer:
         for epoch in range(start_epoch, c.epochs):
             order = epoch_order(c.seed, si, epoch, len(self.train_set), n_samples)
             mine = order[rt.rank :: rt.world].tolist()
+            started = time.perf_counter()
             step = self._epoch(stage, epoch, step, optimizer, mine)
             val_loss = self.validate(stage)
+            self.train_seconds += time.perf_counter() - started  # training and validation, no start-up
             improved = len(self.val_set) == 0 or val_loss < best
             best = val_loss if improved else best
             if self.log:  # before the checkpoint: a resume drops rows newer than its checkpoint
@@ -776,6 +808,7 @@ class Trainer:
                 "epoch": epoch,
                 "step": step,
                 "best_val": best,
+                "train_seconds": self.train_seconds,
                 "config": asdict(self.config),
             }
             if improved:
@@ -790,9 +823,8 @@ class Trainer:
             best = torch.load(
                 self.ckpt_dir / f"best_{self.config.stages[-1]}.pt", map_location="cpu", weights_only=False
             )
-            save_atomic(
-                {k: v for k, v in best.items() if k not in ("optimizer", "rng")}, self.run / "best.pt"
-            )
+            kept = {k: v for k, v in best.items() if k not in ("optimizer", "rng")}
+            save_atomic({**kept, "train_seconds": self.train_seconds}, self.run / "best.pt")
             save_weights(
                 best["model"], best["model_name"], best["model_kwargs"], self.run / "model.safetensors"
             )
@@ -846,11 +878,48 @@ def load_trained(
     return model, info
 
 
-def train(config: TrainConfig, *, resume: bool = False) -> Path:
-    """Train ``config`` (resuming from its run folder's last checkpoint if asked); return the run folder."""
+RUN_FILES = ("config.toml", "log.csv", "val.csv", "best.pt", "model.safetensors", "model.json")
+"""What a run folder holds besides ``checkpoints/`` (and ``tensorboard/``)."""
+
+
+def prepare_run_folder(out: Path, *, resume: bool, overwrite: bool) -> None:
+    """Refuse to start a new run over an existing one unless ``overwrite``, which removes the old run's files.
+
+    A folder that holds anything else than a run is never touched; a file where the folder should be is an
+    error naming it.
+    """
+    if out.exists() and not out.is_dir():
+        raise TrainConfigError(f"--out {out}: is a file, not a run folder")
+    if resume or not out.exists():
+        return
+    held = [name for name in (*RUN_FILES, "checkpoints") if (out / name).exists()]
+    if not held:
+        return
+    if not overwrite:
+        raise TrainConfigError(
+            f"--out {out}: holds a run ({', '.join(held)}); continue it with --resume or replace it with "
+            "--overwrite"
+        )
+    for name in held:
+        path = out / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
+    if (out / "tensorboard").is_dir():
+        shutil.rmtree(out / "tensorboard")
+
+
+def train(config: TrainConfig, *, resume: bool = False, overwrite: bool = False) -> Path:
+    """Train ``config`` (resuming from its run folder's last checkpoint if asked); return the run folder.
+
+    A new run refuses a folder that already holds one unless ``overwrite`` (see :func:`prepare_run_folder`).
+    """
     config.validate()
     if not config.data or not config.out:
         raise TrainConfigError("data and out must be set")
+    if int(os.environ.get("RANK", "0")) == 0:
+        prepare_run_folder(Path(config.out), resume=resume, overwrite=overwrite)
     trainer = Trainer(config, resume=resume)
     try:
         return trainer.fit()

@@ -166,10 +166,8 @@ def register_test_models() -> None:
 
 def unregister_test_models() -> None:
     """Take them out again, so tests parametrised over ``models.names()`` never see them."""
-    from models import _registry
-
     for builder in TEST_BUILDERS:
-        _registry._BUILDERS.pop(builder.__name__, None)
+        models.unregister_model(builder.__name__)
 
 
 @pytest.fixture(autouse=True, scope="module")

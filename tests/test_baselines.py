@@ -122,7 +122,7 @@ def test_predrnnpp_heterogeneous_stack_runs() -> None:
 
 def test_cdna_kernels_normalised_and_masks_softmax_over_kernels_plus_one() -> None:
     model = CDNA(num_kernels=4, kernel_size=3)
-    kernels, masks, _ = model.transforms(torch.rand(2, 2, 16, 16), None)
+    kernels, masks, _, _ = model.transforms(torch.rand(2, 2, 16, 16), None)
     assert kernels.shape == (2, 4, 3, 3)
     assert bool((kernels >= 0).all())
     torch.testing.assert_close(kernels.sum(dim=(-2, -1)), torch.ones(2, 4))

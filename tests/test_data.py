@@ -8,12 +8,14 @@ import pickle
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pipelines_fixtures import one_torch_thread, registered_test_models, write_dataset, write_shard  # noqa: F401  (autouse fixtures)
 from torch.utils.data import DataLoader
 
 from gridgen.errors import ShardError
 from gridgen.shards import Shard
-from pipelines.data import GridSequences, SplitSpec, collate_windows
+from pipelines.data import GridSequences, SplitSpec, coarsen, collate_windows
 
 
 @pytest.fixture(scope="module")
@@ -120,3 +122,40 @@ def test_pickles_without_open_file(data_dir):
     ds[0]
     clone = pickle.loads(pickle.dumps(ds))
     assert torch.equal(clone[0]["frames"], ds[0]["frames"])
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from([2, 4]))
+def test_coarsened_masses_are_valid_and_conservative(seed, factor):
+    """m_O = the block's largest m_O, m_F = its smallest m_F; still m_O + m_F ≤ 255 for valid masses."""
+    rng = np.random.default_rng(seed)
+    m_o = rng.integers(0, 256, (3, 8, 8))
+    m_f = (rng.uniform(0, 1, (3, 8, 8)) * (255 - m_o)).astype(int)
+    masses = np.stack([m_o, m_f], axis=1).astype(np.uint8)
+    coarse = coarsen(masses, factor)
+    assert coarse.shape == (3, 2, 8 // factor, 8 // factor) and coarse.dtype == np.uint8
+    assert (coarse[:, 0].astype(int) + coarse[:, 1] <= 255).all()
+    for i in range(8 // factor):
+        for j in range(8 // factor):
+            block = masses[:, :, i * factor : (i + 1) * factor, j * factor : (j + 1) * factor]
+            assert np.array_equal(coarse[:, 0, i, j], block[:, 0].max(axis=(1, 2)))
+            assert np.array_equal(coarse[:, 1, i, j], block[:, 1].min(axis=(1, 2)))
+
+
+def test_pool_and_crop_shape_the_windows_and_the_grid(data_dir):
+    full = GridSequences(data_dir, window=5, split="all")
+    pooled = GridSequences(data_dir, window=5, split="all", pool=2)
+    cropped = GridSequences(data_dir, window=5, split="all", pool=2, crop=4, with_poses=True)
+    assert pooled.grid["grid_size"] == 8 and pooled.grid["resolution_m"] == 2 * full.grid["resolution_m"]
+    assert cropped.grid["grid_size"] == 4
+    item = cropped[1]
+    shard = Shard(data_dir / f"{item['log']}.h5")
+    raw = shard.masses(item["start"], item["start"] + 5)
+    expected = coarsen(raw, 2)[..., 2:6, 2:6].astype(np.float32) / 255.0
+    np.testing.assert_allclose(item["frames"].numpy(), expected, rtol=0, atol=1e-7)
+    np.testing.assert_array_equal(item["poses"].numpy(), shard.poses[item["start"] : item["start"] + 5])
+    assert collate_windows([item, item])["poses"].shape == (2, 5, 4, 4)
+    with pytest.raises(ValueError, match="pool = 3"):
+        GridSequences(data_dir, window=5, pool=3)
+    with pytest.raises(ValueError, match="crop = 5"):
+        GridSequences(data_dir, window=5, crop=5)

@@ -486,3 +486,39 @@ def test_summarize_table_and_ragged() -> None:
     assert ragged["overall"]["mean"] == pytest.approx(1.75 / 3)
     with pytest.raises(ValueError, match="horizons"):
         M.summarize(table, horizon_s=[0.1])
+
+
+def _all_byte_pairs() -> np.ndarray:
+    """Every (u_O, u_F) byte pair as uint8 masses of shape (1, 2, 256, 256)."""
+    u_o, u_f = np.meshgrid(np.arange(256), np.arange(256), indexing="ij")
+    return np.stack([u_o, u_f])[None].astype(np.uint8)
+
+
+def test_every_byte_pair_is_classified_exactly_however_it_is_read():
+    """Classes from exact integers: occupied iff 2·(255 + u_O − u_F) ≥ 0.85·1020, free iff < 0.2·1020."""
+    from gridgen.shards import dequantize_masses
+
+    stored = _all_byte_pairs()
+    d = stored[0, 0].astype(int) - stored[0, 1].astype(int)
+    occupied, free = 255 + d >= 433.5, 255 + d < 102  # P = (255 + d)/510 against 0.85 and 0.20
+    exact = M.pignistic(stored)[0]
+    read = M.pignistic(dequantize_masses(stored))[0]
+    assert np.array_equal(exact, read)
+    for p in (exact, read):
+        assert np.array_equal(p >= M.OCCUPIED_THRESHOLD, occupied)
+        assert np.array_equal(p < M.FREE_THRESHOLD, free)
+    assert np.count_nonzero(255 + d == 102) == 256 - 153  # the pairs with P = 0.2 exactly: unknown
+
+
+def test_a_perfect_prediction_of_every_byte_pair_scores_zero():
+    from gridgen.shards import dequantize_masses
+
+    truth = M.pignistic(_all_byte_pairs())
+    predicted = M.pignistic(dequantize_masses(_all_byte_pairs()).astype(np.float64))
+    assert M.image_similarity(predicted, truth)[0] == 0.0
+    assert M.mse_per_frame(predicted, truth)[0] == 0.0
+
+
+def test_pignistic_leaves_values_off_the_lattice_alone():
+    masses = np.array([0.3, 0.1 + 1e-5])[None, :, None, None]
+    assert M.pignistic(masses)[0, 0, 0] == 0.3 + 0.5 * (1 - 0.3 - (0.1 + 1e-5))

@@ -6,28 +6,68 @@ from __future__ import annotations
 
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import models
+from models.baselines import EgoPersistence
+from models.layers import HEADS, EvidentialHead
 
 SIZE = (32, 32)
 STEPS = 6
 N_CONTEXT = 3
 PREDNETS = ("prednet", "prednet_taa", "prednet_saa")
+LEARNED = models.names(baselines=False)
+# Every learned model with each output head, and the non-learned baselines (which have one form).
+VARIANTS = [f"{n}:{head}" for n in LEARNED for head in HEADS] + models.names(baselines=True)
 # Models whose parameter shapes depend on the grid size are built for the small test grid.
 SMALL = {name: {"input_size": SIZE} for name in PREDNETS}
 
 
-def build_small(name: str, seed: int = 0) -> torch.nn.Module:
+def build_small(variant: str, seed: int = 0) -> torch.nn.Module:
+    """``name`` or ``name:head``, built for the small test grid with seeded weights.
+
+    A residual evidential head starts at zero (the untrained model repeats its input), which would hide
+    the network behind it from these tests; its weights get seeded noise here.
+    """
+    name, _, head = variant.partition(":")
     torch.manual_seed(seed)
-    return models.build(name, **SMALL.get(name, {}))
+    model = models.build(name, **SMALL.get(name, {}), **({"head": head} if head else {}))
+    for module in model.modules():
+        if isinstance(module, EvidentialHead):
+            torch.nn.init.normal_(module.conv.weight, std=0.3)
+    return model
 
 
-def sample_frames(seed: int = 1, steps: int = STEPS) -> torch.Tensor:
-    return torch.rand(1, steps, 2, *SIZE, generator=torch.Generator().manual_seed(seed))
+def sample_frames(seed: int = 1, steps: int = STEPS, batch: int = 1) -> torch.Tensor:
+    """Random valid masses: m_O uniform, m_F uniform in what is left."""
+    g = torch.Generator().manual_seed(seed)
+    m_o = torch.rand(batch, steps, 1, *SIZE, generator=g)
+    m_f = torch.rand(batch, steps, 1, *SIZE, generator=g) * (1 - m_o)
+    return torch.cat([m_o, m_f], dim=2)
+
+
+def sample_poses(frames: torch.Tensor, seed: int = 3) -> torch.Tensor:
+    """(B, T, 4, 4) grid poses driving forward ~1 m per frame with a slight turn."""
+    g = torch.Generator().manual_seed(seed)
+    b, t = frames.shape[:2]
+    yaw = torch.cumsum(0.05 * torch.rand(t, generator=g, dtype=torch.float64), 0).expand(b, t)
+    poses = torch.eye(4, dtype=torch.float64).repeat(b, t, 1, 1)
+    poses[..., 0, 0], poses[..., 0, 1] = torch.cos(yaw), -torch.sin(yaw)
+    poses[..., 1, 0], poses[..., 1, 1] = torch.sin(yaw), torch.cos(yaw)
+    poses[..., 0, 3] = torch.cumsum(torch.cos(yaw), 1)
+    poses[..., 1, 3] = torch.cumsum(torch.sin(yaw), 1)
+    return poses
 
 
 def predict(model: torch.nn.Module, frames: torch.Tensor, n_context: int = N_CONTEXT) -> torch.Tensor:
+    if isinstance(model, EgoPersistence):
+        return model(frames, n_context, poses=sample_poses(frames), resolution_m=1.0)
     return model(frames, n_context)
+
+
+def learned(variants: list[str]) -> list[str]:
+    return [v for v in variants if ":" in v]
 
 
 def test_paper_models_are_registered():
@@ -36,7 +76,7 @@ def test_paper_models_are_registered():
         models.build("no_such_model")
 
 
-@pytest.mark.parametrize("name", models.names())
+@pytest.mark.parametrize("name", learned(VARIANTS))
 def test_forward_backward_reaches_every_parameter(name):
     model = build_small(name)
     frames = sample_frames()
@@ -50,7 +90,7 @@ def test_forward_backward_reaches_every_parameter(name):
     assert not dead, f"parameters without gradient: {dead}"
 
 
-@pytest.mark.parametrize("name", models.names())
+@pytest.mark.parametrize("name", VARIANTS)
 def test_eval_mode_is_deterministic(name):
     model = build_small(name).eval()
     frames = sample_frames()
@@ -60,7 +100,7 @@ def test_eval_mode_is_deterministic(name):
     assert [(n, p.data_ptr()) for n, p in model.named_parameters()] == parameters, "forward made parameters"
 
 
-@pytest.mark.parametrize("name", models.names())
+@pytest.mark.parametrize("name", VARIANTS)
 def test_frames_from_n_context_on_are_never_read(name):
     model = build_small(name).eval()
     frames = sample_frames()
@@ -70,7 +110,7 @@ def test_frames_from_n_context_on_are_never_read(name):
         assert torch.equal(predict(model, frames), predict(model, changed))
 
 
-@pytest.mark.parametrize("name", models.names())
+@pytest.mark.parametrize("name", VARIANTS)
 @pytest.mark.parametrize("k", [0, 2])
 def test_frame_k_only_affects_predictions_after_k(name, k):
     model = build_small(name).eval()
@@ -83,7 +123,7 @@ def test_frame_k_only_affects_predictions_after_k(name, k):
     assert not torch.equal(a[:, k + 1], b[:, k + 1]), "prediction k + 1 should see frame k"
 
 
-@pytest.mark.parametrize("name", models.names())
+@pytest.mark.parametrize("name", VARIANTS)
 def test_samples_in_a_batch_do_not_mix(name):
     model = build_small(name).eval()
     frames = torch.cat([sample_frames(seed=1), sample_frames(seed=2)])
@@ -93,7 +133,7 @@ def test_samples_in_a_batch_do_not_mix(name):
     torch.testing.assert_close(together, alone, atol=1e-5, rtol=1e-4)
 
 
-@pytest.mark.parametrize("name", models.names())
+@pytest.mark.parametrize("name", learned(VARIANTS))
 def test_state_dict_round_trip(name):
     source, target = build_small(name, seed=0).eval(), build_small(name, seed=1).eval()
     frames = sample_frames()
@@ -103,7 +143,7 @@ def test_state_dict_round_trip(name):
         assert torch.equal(predict(source, frames), predict(target, frames))
 
 
-@pytest.mark.parametrize("name", models.names())
+@pytest.mark.parametrize("name", learned(VARIANTS))
 def test_bf16_autocast_on_cpu(name):
     model = build_small(name)
     frames = sample_frames()
@@ -188,3 +228,61 @@ def test_prednet_rejects_bad_inputs():
         model(torch.rand(1, 3, 2, 64, 64), 2)
     with pytest.raises(ValueError, match="divisible"):
         models.build("prednet", input_size=(36, 36))
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    name=st.sampled_from(models.names()),
+    seed=st.integers(0, 2**16),
+    scale=st.sampled_from([0.1, 1.0, 10.0]),
+    extreme=st.sampled_from(["random", "vacuous", "certain"]),
+)
+def test_every_predicted_frame_of_an_evidential_model_is_a_valid_mass(name, seed, scale, extreme):
+    """m_O, m_F ≥ 0 and m_O + m_F ≤ 1 for random weights (of any scale) and random or extreme inputs."""
+    variant = name if models.info(name).baseline else f"{name}:evidential"
+    model = build_small(variant, seed).eval()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0.0, scale, generator=torch.Generator().manual_seed(seed))
+    frames = sample_frames(seed)
+    if extreme == "vacuous":
+        frames.zero_()
+    elif extreme == "certain":
+        frames[:, :, 0] = (frames[:, :, 0] > 0.5).float()
+        frames[:, :, 1] = 1.0 - frames[:, :, 0]
+    with torch.no_grad():
+        out = predict(model, frames).double()
+    assert torch.isfinite(out).all()
+    assert (out >= 0).all() and (out <= 1).all()
+    assert (out.sum(dim=2) <= 1.0 + 1e-6).all()
+
+
+@pytest.mark.parametrize("name", [n for n in LEARNED if n != "cdna"])
+def test_an_untrained_residual_head_repeats_the_last_known_grid(name):
+    """Zero-initialised corrections: prediction t is frame t − 1 in context, then the last prediction."""
+    torch.manual_seed(0)
+    model = models.build(name, **SMALL.get(name, {}), head="evidential").eval()
+    frames = sample_frames()
+    with torch.no_grad():
+        out = model(frames, N_CONTEXT)
+    torch.testing.assert_close(out[:, 1 : N_CONTEXT + 1], frames[:, :N_CONTEXT], atol=3e-3, rtol=0)
+    held = out[:, N_CONTEXT : N_CONTEXT + 1].expand_as(out[:, N_CONTEXT + 1 :])
+    torch.testing.assert_close(out[:, N_CONTEXT + 1 :], held, atol=3e-3 * STEPS, rtol=0)
+
+
+def test_an_untrained_cdna_correction_keeps_the_advected_grid():
+    """CDNA's evidential head corrects its advected grid; at zero it leaves the advection as it was."""
+    frames = sample_frames()
+    torch.manual_seed(0)
+    direct = models.build("cdna").eval()
+    torch.manual_seed(0)
+    evidential = models.build("cdna", head="evidential").eval()
+    with torch.no_grad():
+        a, b = direct(frames, N_CONTEXT), evidential(frames, N_CONTEXT)
+    torch.testing.assert_close(a[:, 1:2], b[:, 1:2], atol=3e-3, rtol=0)
+    assert not torch.equal(a[:, 1], frames[:, 0]), "the advection itself is not the identity"
+
+
+def test_heads_are_checked():
+    with pytest.raises(ValueError, match="head must be one of"):
+        models.build("convlstm", head="softmax")

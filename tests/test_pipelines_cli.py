@@ -105,11 +105,17 @@ def test_fit_reports_errors(shards, tmp_path, config_file):
     assert result.exit_code == 2 and "at step 2" in result.output
     result = invoke("fit", "--out", tmp_path / "nothing", "--resume")
     assert result.exit_code == 2 and "config.toml" in result.output
+    result = invoke("fit", "--data", shards, "--model", "persistence", "--out", tmp_path / "p")
+    assert result.exit_code == 2 and "nothing to train" in result.output
 
 
 def test_models_lists_the_registry():
     result = invoke("models")
     assert result.exit_code == 0 and TINY in result.output.split()
+    assert (
+        "persistence  baseline" in result.output
+        and "ego_persistence  baseline, uses future poses" in result.output
+    )
 
 
 def test_config_prints_the_resolved_toml(config_file):
@@ -118,6 +124,15 @@ def test_config_prints_the_resolved_toml(config_file):
     result = invoke("config", "--config", config_file, "seed=7")
     assert "epochs = 1\n" in result.output and "seed = 7\n" in result.output
     assert invoke("config", "--preset", "nope").exit_code == 2
+
+
+def test_the_cpu_preset_sizes_each_model_and_turns_the_evidential_head_on():
+    result = invoke("config", "--preset", "cpu", "model=prednet_taa")
+    assert result.exit_code == 0, result.output
+    assert "pool = 2\n" in result.output and 'head = "evidential"' in result.output
+    assert "stack_sizes = [2, 16, 32, 64]" in result.output
+    result = invoke("config", "--preset", "cpu", "model=convlstm", 'model_kwargs.head="direct"')
+    assert 'head = "direct"' in result.output and "channels = [16, 32, 32]" in result.output
 
 
 @pytest.fixture(scope="module")
@@ -160,7 +175,10 @@ def test_evaluate_writes_metrics_and_figures(report):
     assert per_horizon["mse"]["n"][0] == 5 and per_horizon["mobbm"]["n"][0] == 5
     with open(report / "metrics.csv") as fh:
         rows = list(csv.DictReader(fh))
-    assert len(rows) == 3 * (12 + 1) and {r["metric"] for r in rows} == {"mse", "is", "mobbm"}
+    scored = {TINY, "persistence", "ego_persistence", "flow"}
+    assert set(document["metrics"]) == scored and set(meta["models"]) == scored
+    assert meta["models"]["persistence"]["baseline"] and not meta["models"][TINY]["baseline"]
+    assert len(rows) == 4 * 3 * (12 + 1) and {r["metric"] for r in rows} == {"mse", "is", "mobbm"}
     assert (report / "horizon.png").stat().st_size > 0 and (report / "pictures.png").stat().st_size > 0
 
 
@@ -198,12 +216,91 @@ def test_compare_writes_the_table(report, tmp_path):
     assert result.exit_code == 0, result.output
     meta = json.loads((report / "metrics.json").read_text())["meta"]
     expected_is = f"{meta['training_horizon']['is']['mean']:.2f}"
-    assert f"| {TINY} (tiny) | 0.0 | {expected_is} ± " in result.output
-    assert (tmp_path / "table.md").read_text() == result.output.rstrip("\n") + "\n"
+    row = next(line for line in result.output.splitlines() if line.startswith(f"| {TINY} (tiny) |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1] == "0.0" and float(cells[2]) >= 0 and cells[3].startswith(f"{expected_is} ± ")
+    assert result.output.count("| *persistence* |") == 1, "a baseline of the same windows is shown once"
+    assert f"{TINY} (tiny) vs persistence: IS 1.2 s " in result.output
+    assert (tmp_path / "table.md").read_text() == result.output
+    assert (tmp_path / "table_horizon.png").stat().st_size > 0
     with open(tmp_path / "table.csv") as fh:
         rows = list(csv.DictReader(fh))
-    assert len(rows) == 2 and rows[0]["params"] == str(meta["n_params"]) and rows[0]["is"] == expected_is
+    assert [r["model"] for r in rows] == [f"{TINY} (tiny)"] * 2 + ["persistence", "ego_persistence", "flow"]
+    assert rows[0]["params"] == str(meta["n_params"]) and float(rows[0]["is_train"]) == pytest.approx(
+        meta["training_horizon"]["is"]["mean"], rel=1e-5
+    )
+    assert [r["baseline"] for r in rows] == ["0", "0", "1", "1", "1"]
     assert invoke("compare", tmp_path / "nothing").exit_code == 2
+
+
+def test_evaluate_a_baseline_on_the_windows_a_run_would_score(run, shards, tmp_path):
+    """--model NAME scores a baseline with fit's split settings; it equals the baseline beside a model."""
+    out = tmp_path / "persistence"
+    result = invoke(
+        "evaluate",
+        "--model",
+        "persistence",
+        "--data",
+        shards,
+        "--out",
+        out,
+        "--baselines",
+        "none",
+        'val_logs=["2011_09_26_drive_0005_sync"]',
+        'test_logs=["2011_09_26_drive_0015_sync"]',
+    )
+    assert result.exit_code == 0, result.output
+    alone = json.loads((out / "metrics.json").read_text())
+    assert set(alone["metrics"]) == {"persistence"} and alone["meta"]["n_params"] == 0
+    assert alone["meta"]["logs"] == ["2011_09_26_drive_0015_sync"]
+    beside = tmp_path / "beside"
+    assert invoke("evaluate", "--checkpoint", run, "--data", shards, "--out", beside).exit_code == 0
+    paired = json.loads((beside / "metrics.json").read_text())
+    assert paired["metrics"]["persistence"] == alone["metrics"]["persistence"]
+    assert "| *persistence* |" in result.output and "wrote" in result.output
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--model", "prednet"], "is learned"),
+        (["--model", "no_such_model"], "unknown model"),
+        (["--model", "persistence"], "--out is needed"),
+        (["--model", "persistence", "--checkpoint", "x"], "either --checkpoint"),
+        ([], "either --checkpoint"),
+        (["--model", "persistence", "--out", "o", "--baselines", "nope"], "unknown model 'nope'"),
+        (["--model", "persistence", "--out", "o", "--preset", "nope"], "unknown preset"),
+        (["--model", "persistence", "--out", "o", "window=x"], "window must be an integer"),
+    ],
+)
+def test_evaluate_refuses_what_it_cannot_score(shards, tmp_path, args, message):
+    result = invoke("evaluate", "--data", shards, *[tmp_path / a if a in ("x", "o") else a for a in args])
+    assert result.exit_code == 2 and message in result.output and "Traceback" not in result.output
+
+
+def test_evaluate_with_a_preset_scores_its_windows(shards, tmp_path):
+    """--preset cpu with --model: the cpu preset's coarsened 8 × 8 grids of the 16 × 16 test shards."""
+    out = tmp_path / "cpu"
+    result = invoke(
+        "evaluate",
+        "--model",
+        "flow",
+        "--preset",
+        "cpu",
+        "--data",
+        shards,
+        "--out",
+        out,
+        "--baselines",
+        "persistence",
+        "--split",
+        "all",
+        "--max-windows",
+        "2",
+    )
+    assert result.exit_code == 0, result.output
+    meta = json.loads((out / "metrics.json").read_text())["meta"]
+    assert (meta["pool"], meta["grid_size"], set(meta["models"])) == (2, 8, {"flow", "persistence"})
 
 
 def test_predict_writes_a_prediction_shard(run, shards, tmp_path):
@@ -259,3 +356,22 @@ def test_predict_defaults_and_errors(run, shards, tmp_path):
     assert pred.timestamps_ns[-1] == 39 * 100_000_000 + 10 * 100_000_000
     bad = invoke("predict", "--checkpoint", tmp_path / "none.pt", "--input", out, "--out", tmp_path / "x.h5")
     assert bad.exit_code == 2 and "no checkpoint" in bad.output
+
+
+def test_fit_never_destroys_an_existing_run(shards, config_file, tmp_path):
+    out = tmp_path / "run"
+    args = ["fit", "--data", shards, "--model", TINY, "--out", out, "--config", config_file]
+    assert invoke(*args).exit_code == 0
+    log = (out / "log.csv").read_text()
+    (out / "notes.txt").write_text("mine")
+    refused = invoke(*args, "seed=9")
+    assert refused.exit_code == 2 and "holds a run" in refused.output and "--overwrite" in refused.output
+    assert (out / "log.csv").read_text() == log and (out / "checkpoints" / "last.pt").exists()
+    both = invoke("fit", "--out", out, "--resume", "--overwrite")
+    assert both.exit_code == 2 and "choose one" in both.output
+    replaced = invoke(*args, "seed=9", "--overwrite")
+    assert replaced.exit_code == 0, replaced.output
+    assert "seed = 9\n" in (out / "config.toml").read_text() and (out / "notes.txt").read_text() == "mine"
+    (tmp_path / "file").write_text("x")
+    result = invoke("fit", "--data", shards, "--model", TINY, "--out", tmp_path / "file")
+    assert result.exit_code == 2 and "is a file" in result.output

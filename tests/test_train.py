@@ -100,6 +100,26 @@ def test_quick_preset_shrinks_prednet_but_overrides_win():
     assert c.model_kwargs["stack_sizes"] == [2, 8, 8, 8]
 
 
+@pytest.mark.parametrize("name", models.names(baselines=False))
+def test_cpu_preset_builds_every_model_with_valid_masses(name):
+    """--preset cpu: coarsened 64 × 64 grids and the evidential head for every model (motion where it can)."""
+    c = load_train_config(preset="cpu", overrides=[f"model={name}"])
+    assert c.pool == 2 and c.model_kwargs["head"] == "evidential" and c.occupied_weight > 1
+    model, kwargs = tr.build_model(name, c.model_kwargs, 128 // c.pool)
+    assert kwargs == {**c.model_kwargs, **({"input_size": [64, 64]} if "input_size" in kwargs else {})}
+    assert models.info(name).preset_kwargs("cpu") == {k: v for k, v in c.model_kwargs.items()}
+
+
+def test_occupied_cells_weigh_more_in_the_l1_loss():
+    predicted, target = torch.zeros(1, 2, 2, 1, 2), torch.zeros(1, 2, 2, 1, 2)
+    target[0, :, 0, 0, 0] = 1.0  # one occupied cell per frame, the other cell free of error
+    predicted[0, :, 1, 0, 1] = 0.4
+    assert tr.masked_l1(predicted, target) == pytest.approx(0.5 * (2 * 1.0 + 2 * 0.4) / 8)
+    # weights 3 for the occupied cells (both channels), 1 elsewhere: Σ w·|e| / Σ w over 2 channels
+    weighted = (3 * 1.0 + 1 * 0.4) * 2 / ((3 + 1) * 2 * 2)
+    assert tr.masked_l1(predicted, target, 3.0) == pytest.approx(0.5 * weighted)
+
+
 # ------------------------------------------------------------------------- schedules and losses
 
 
@@ -162,6 +182,17 @@ def test_train_writes_the_run_folder_and_loss_goes_down(shards, tmp_path):
     assert info["model_name"] == TINY and info["n_params"] == sum(p.numel() for p in model.parameters())
     last = torch.load(run / "checkpoints" / "last.pt", weights_only=False)
     assert {"model", "model_name", "model_kwargs", "optimizer", "scheduler", "rng", "data_order"} <= set(last)
+    assert 0 < last["train_seconds"] <= info["train_seconds"] < 600, "best.pt holds the whole run's time"
+
+
+def test_pool_and_crop_train_on_smaller_grids(shards, tmp_path):
+    config = tiny(shards, tmp_path / "run", "pool=2", "crop=4", "stages=t+1", "epochs=1")
+    trainer = tr.Trainer(config)
+    assert trainer.train_set[0]["frames"].shape[-2:] == (4, 4) and trainer.val_set.grid["grid_size"] == 4
+    _, info = load_trained(trainer.fit())
+    assert info["config"]["pool"] == 2 and info["config"]["crop"] == 4
+    with pytest.raises(TrainConfigError, match="pool must be >= 1"):
+        tiny(shards, tmp_path / "bad", "pool=0")
 
 
 def test_baseline_without_error_mode_trains(shards, tmp_path):

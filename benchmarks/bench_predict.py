@@ -1,0 +1,146 @@
+"""Learned models against the baselines on a synthetic benchmark, every model trained with ``--preset cpu``.
+
+    python benchmarks/bench_predict.py [--work bench_predict] [--seed 1] [--models prednet,prednet_taa]
+
+Builds the benchmark with the project's own commands: ``gridgen synth`` (``--train 8 --val 2 --test 3``
+drives of ``--frames 310`` sweeps, so the test drives hold 30 non-overlapping windows of 5 + 25 frames),
+``gridgen convert``, then for each model ``train-models fit --preset cpu`` and ``train-models evaluate``
+(which scores persistence, ego_persistence and flow on the same windows), and ``train-models compare``.
+It prints the results table (IS, MSE, MOBBM ± 95 % CI over 0.1–1.5 s and at 2.5 s, training minutes),
+the standings of each model against persistence, and the wall time of every step; the table, its CSV and
+the horizon plot are written to WORK/report.*. Steps whose outputs exist are reused (``--fresh`` redoes
+everything), so an interrupted benchmark continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from _machine import describe
+
+LEARNED = ("prednet", "prednet_taa", "prednet_saa", "predrnnpp", "cdna", "convlstm")
+BIN = Path(sys.executable).parent
+
+
+def run(*args: str) -> float:
+    """Run one project command (its output passed through on failure); return its wall time in s."""
+    start = time.perf_counter()
+    done = subprocess.run([str(BIN / args[0]), *args[1:]], capture_output=True, text=True)
+    if done.returncode != 0:
+        sys.stderr.write(done.stdout + done.stderr)
+        raise SystemExit(f"failed: {' '.join(args)}")
+    return time.perf_counter() - start
+
+
+def drive(k: int) -> str:
+    return f"2000_01_01_drive_{k:04d}_sync"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--work", type=Path, default=Path("bench_predict"), help="Working folder.")
+    parser.add_argument("--seed", type=int, default=1, help="World seed of the synthetic drives.")
+    parser.add_argument("--train", type=int, default=8, help="Training drives.")
+    parser.add_argument("--val", type=int, default=2, help="Validation drives.")
+    parser.add_argument("--test", type=int, default=3, help="Test drives.")
+    parser.add_argument("--frames", type=int, default=310, help="Sweeps per drive.")
+    parser.add_argument("--models", default=",".join(LEARNED), help="Comma-separated models to train.")
+    parser.add_argument("--preset", default="cpu", help="Training preset of every model.")
+    parser.add_argument("--fresh", action="store_true", help="Delete WORK first.")
+    parser.add_argument("settings", nargs="*", help="Extra key=value training settings for every model.")
+    args = parser.parse_args()
+    work: Path = args.work
+    if args.fresh and work.exists():
+        shutil.rmtree(work)
+    n = args.train + args.val + args.test
+    val = [drive(k) for k in range(args.train + 1, args.train + args.val + 1)]
+    test = [drive(k) for k in range(args.train + args.val + 1, n + 1)]
+    split = [f"val_logs={val}".replace("'", '"'), f"test_logs={test}".replace("'", '"')]
+    times: dict[str, float] = {}
+    print(f"machine: {describe()}")
+    print(f"benchmark: seed {args.seed}, {args.train}/{args.val}/{args.test} drives of {args.frames} sweeps")
+    if not (work / "shards" / f"{drive(n)}.h5").exists():
+        times["synth"] = run(
+            "gridgen",
+            "synth",
+            str(work / "logs"),
+            "--drives",
+            str(n),
+            "--frames",
+            str(args.frames),
+            "--seed",
+            str(args.seed),
+            "--quiet",
+        )
+        times["convert"] = run("gridgen", "convert", str(work / "logs"), "-o", str(work / "shards"), "-q")
+    reports = []
+    for model in [m for m in args.models.split(",") if m]:
+        run_dir, report = work / "runs" / model, work / "reports" / model
+        if not (run_dir / "best.pt").exists():
+            if run_dir.exists():
+                shutil.rmtree(run_dir)
+            times[f"fit {model}"] = run(
+                "train-models",
+                "fit",
+                "--data",
+                str(work / "shards"),
+                "--model",
+                model,
+                "--out",
+                str(run_dir),
+                "--preset",
+                args.preset,
+                *split,
+                "progress=false",
+                *args.settings,
+            )
+            print(f"trained {model} in {times[f'fit {model}'] / 60:.1f} min", flush=True)
+        if not (report / "metrics.json").exists() or f"fit {model}" in times:
+            times[f"evaluate {model}"] = run(
+                "train-models",
+                "evaluate",
+                "--checkpoint",
+                str(run_dir),
+                "--data",
+                str(work / "shards"),
+                "--out",
+                str(report),
+            )
+        reports.append(str(report))
+    if not reports:  # the baselines alone, on the windows the preset would score
+        report = work / "reports" / "persistence"
+        times["evaluate baselines"] = run(
+            "train-models",
+            "evaluate",
+            "--model",
+            "persistence",
+            "--preset",
+            args.preset,
+            "--data",
+            str(work / "shards"),
+            "--out",
+            str(report),
+            *split,
+        )
+        reports.append(str(report))
+    table = subprocess.run(
+        [str(BIN / "train-models"), "compare", *reports, "--out", str(work / "report")],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    print()
+    print(table)
+    print("wall time per step:")
+    for step, seconds in times.items():
+        print(f"  {step:<24} {seconds / 60:6.1f} min")
+    print(f"table: {work / 'report.md'}, plot: {work / 'report_horizon.png'}")
+
+
+if __name__ == "__main__":
+    main()
