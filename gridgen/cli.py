@@ -362,6 +362,60 @@ def inspect(
 
 
 @app.command(rich_help_panel="Shards")
+def export(
+    shards: Annotated[list[Path], typer.Argument(help="Shards (.h5) to export.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="MCAP file to write (.mcap).")],
+    predictions: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--predictions", help="Prediction shard from `train-models predict` (repeatable, one per model)."
+        ),
+    ] = None,
+    points: Annotated[
+        list[Path] | None,
+        typer.Option("--points", help="Source log (or a folder of logs) whose sweeps go along (repeatable)."),
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or summary.")] = False,
+) -> None:
+    """Write shards (grids, poses, boxes, predictions, sweeps) as one MCAP file for Foxglove."""
+    from tqdm.auto import tqdm
+
+    from gridgen.export import export_mcap
+
+    bars: list = []  # the progress bar (on a terminal) starts once every input has been checked
+
+    def start(total: int) -> None:
+        bars.append(
+            tqdm(total=total, unit="frame", desc="export", disable=True if quiet else None, leave=False)
+        )
+
+    def stop() -> None:
+        for bar in bars:
+            bar.close()
+
+    try:
+        summary = export_mcap(
+            shards,
+            out,
+            predictions=predictions or (),
+            points=points or (),
+            progress=lambda n: bars[0].update(n),
+            on_total=start,
+        )
+    except GridgenError as exc:
+        stop()
+        _fail(str(exc), code=1)
+    except Exception as exc:  # noqa: BLE001 - anything unforeseen is still one line, never a traceback
+        stop()
+        _fail(f"{', '.join(map(str, shards))}: cannot export: {_one_line(exc)}", code=1)
+    stop()
+    if not quiet:
+        typer.echo(f"wrote {summary.path}: {summary.frames} frames")
+        for topic, count in summary.topics.items():
+            typer.echo(f"  {topic:<36} {count} messages")
+
+
+@app.command(rich_help_panel="Shards")
 def config(
     config_file: ConfigOpt = None,
     sets: SetOpt = None,
