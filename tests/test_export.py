@@ -3,6 +3,7 @@ protobuf schemas stored in the file itself."""
 
 from __future__ import annotations
 
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -17,9 +18,13 @@ from gridgen.dst import pignistic
 from gridgen.export import ExportError, export_mcap, grid_cells, quaternion
 from gridgen.shards import Shard, ShardWriter, dequantize_masses
 
-pytest.importorskip("foxglove", reason="the foxglove extra is not installed")
-descriptor_pb2 = pytest.importorskip("google.protobuf.descriptor_pb2")
-from google.protobuf import descriptor_pool, message_factory  # noqa: E402
+try:  # ./run installs the foxglove extra, so under CI a missing SDK fails instead of skipping
+    import foxglove  # noqa: F401
+except ImportError:
+    if os.environ.get("CI"):
+        raise
+    pytest.skip("the foxglove extra is not installed", allow_module_level=True)
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 
 runner = CliRunner()
