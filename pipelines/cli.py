@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import typer
@@ -18,9 +20,31 @@ app = typer.Typer(
 )
 
 
-def _fail(exc: Exception) -> None:
-    typer.echo(f"error: {exc}", err=True)
-    raise typer.Exit(2)
+def _message(exc: BaseException) -> str:
+    """The first line of an exception's message (a KeyError's without its quotes)."""
+    text = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
+    lines = str(text).strip().splitlines()
+    return lines[0] if lines else type(exc).__name__
+
+
+@contextmanager
+def _one_line_errors() -> Iterator[None]:
+    """Every failure of a command as one line: deliberate errors exit 2, anything unforeseen exits 1."""
+    from gridgen.errors import GridgenError
+
+    try:
+        yield
+    except typer.Exit:
+        raise
+    except (GridgenError, ValueError, KeyError, OSError) as exc:  # configuration, data and file problems
+        typer.echo(f"error: {_message(exc)}", err=True)
+        raise typer.Exit(2) from None
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
+        raise typer.Exit(130) from None
+    except Exception as exc:  # noqa: BLE001 - a bug still reaches the user as one line, never a traceback
+        typer.echo(f"error: unexpected {type(exc).__name__}: {_message(exc)}", err=True)
+        raise typer.Exit(1) from None
 
 
 @app.command(rich_help_panel="Training")
@@ -45,14 +69,13 @@ def fit(
     """Train with the paper's two-stage protocol (t+1, then t+5); the best validation weights are kept."""
     from pipelines.train import (
         TrainConfigError,
-        TrainingDiverged,
         config_for_resume,
         load_train_config,
         train,
     )
 
     options = {"data": data, "model": model, "out": str(out)}
-    try:
+    with _one_line_errors():
         if resume and overwrite:
             raise TrainConfigError("--resume continues the run in OUT, --overwrite replaces it: choose one")
         if resume:
@@ -64,8 +87,6 @@ def fit(
                 config, overrides, preset=preset, base={k: v for k, v in options.items() if v is not None}
             )
         run = train(cfg, resume=resume, overwrite=overwrite)
-    except (TrainConfigError, TrainingDiverged, FileNotFoundError) as exc:
-        _fail(exc)
     typer.echo(f"trained {cfg.model}: {run / 'model.safetensors'}")
 
 
@@ -87,12 +108,10 @@ def config(
     overrides: list[str] = typer.Argument(None, help="key=value overrides."),
 ) -> None:
     """Print the resolved training configuration as TOML."""
-    from pipelines.train import TrainConfigError, load_train_config
+    from pipelines.train import load_train_config
 
-    try:
+    with _one_line_errors():
         typer.echo(load_train_config(config_file, overrides, preset=preset).to_toml(), nl=False)
-    except TrainConfigError as exc:
-        _fail(exc)
 
 
 @app.command(rich_help_panel="Evaluation")
@@ -134,12 +153,11 @@ def evaluate(
     """MSE, Image Similarity and MOBBM (mean ± 95 % CI) of a model and the baselines, on the same windows."""
     from pipelines.evaluate import compare as run_compare
     from pipelines.evaluate import evaluate as run_evaluate
-    from pipelines.train import TrainConfigError
 
     chosen = (
         [] if baselines.strip().lower() == "none" else [b.strip() for b in baselines.split(",") if b.strip()]
     )
-    try:
+    with _one_line_errors():
         report = run_evaluate(
             checkpoint,
             data,
@@ -156,8 +174,6 @@ def evaluate(
             similarity=similarity,
         )
         table = run_compare([report])
-    except (ValueError, KeyError, FileNotFoundError, TrainConfigError) as exc:
-        _fail(exc)
     typer.echo(table, nl=False)
     typer.echo(f"wrote {report}")
 
@@ -171,10 +187,8 @@ def compare(
     persistence for several evaluated runs."""
     from pipelines.evaluate import compare as run_compare
 
-    try:
+    with _one_line_errors():
         typer.echo(run_compare(runs, out), nl=False)
-    except (ValueError, KeyError, FileNotFoundError) as exc:
-        _fail(exc)
 
 
 @app.command(rich_help_panel="Evaluation")
@@ -192,12 +206,10 @@ def predict(
     """Write the model's predicted grids as a shard (see pipelines.predict for the frame layout)."""
     from pipelines.predict import predict_shard
 
-    try:
+    with _one_line_errors():
         path = predict_shard(
             checkpoint, input, out, n_context=n_context, horizon=horizon, stride=stride, device=device
         )
-    except (ValueError, FileNotFoundError) as exc:
-        _fail(exc)
     typer.echo(f"wrote {path}")
 
 

@@ -90,9 +90,11 @@ def resolve_shards(source: str | Path | Sequence[str | Path]) -> list[Path]:
     items = [source] if isinstance(source, (str, Path)) else list(source)
     paths: list[Path] = []
     for item in items:
+        if not Path(item).exists():
+            raise ShardError(f"{item}: no such file or folder")
         found = find_shards(item)
         if not found:
-            raise ShardError(f"{item}: no shards found")
+            raise ShardError(f"{item}: no shards (*.h5) found")
         paths.extend(found)
     return paths
 

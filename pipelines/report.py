@@ -105,8 +105,11 @@ def read_metrics(path: str | Path) -> tuple[dict, dict]:
     path = Path(path)
     if path.is_dir():
         path = path / "metrics.json"
-    document = json.loads(path.read_text())
-    return _none_to_nan(document["metrics"]), document.get("meta", {})
+    try:
+        document = json.loads(path.read_text())
+        return _none_to_nan(document["metrics"]), document.get("meta", {})
+    except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(f"{path}: not a metrics.json written by train-models evaluate ({exc})") from None
 
 
 def model_style(name: str, index: int) -> tuple[str, str | None]:

@@ -73,6 +73,7 @@ from torch.utils.data import DataLoader
 
 import models
 from gridgen.config import toml_value
+from gridgen.errors import GridgenError
 from pipelines.data import KITTI_TEST, KITTI_VAL, GridSequences, SplitSpec, _matches, collate_windows
 
 if sys.version_info >= (3, 11):
@@ -86,11 +87,11 @@ DEVICES = ("auto", "cpu", "cuda")
 PRECISIONS = ("auto", "fp32", "bf16")
 
 
-class TrainConfigError(ValueError):
+class TrainConfigError(GridgenError, ValueError):
     """A training configuration value is invalid or unknown; the message names the key."""
 
 
-class TrainingDiverged(RuntimeError):
+class TrainingDiverged(GridgenError, RuntimeError):
     """The loss became NaN or infinite; the message names the step and the last good checkpoint."""
 
 
@@ -153,6 +154,8 @@ class TrainConfig:
         _need(self.num_workers >= 0, "num_workers", "must be >= 0")
         _need(self.val_windows >= 0, "val_windows", "must be >= 0")
         _need(self.crop >= 0, "crop", "must be >= 0")
+        _need(0 <= self.seed < 2**32, "seed", "must be in [0, 2**32)")
+        _need(0 <= self.split_seed < 2**32, "split_seed", "must be in [0, 2**32)")
         _need(self.pool >= 1, "pool", "must be >= 1")
         _need(self.occupied_weight > 0, "occupied_weight", "must be > 0")
         _need(self.model in models.names(), "model", f"must be one of {', '.join(models.names())}")
@@ -422,7 +425,15 @@ def make_split(config: TrainConfig, log_names: list[str]) -> SplitSpec:
 
 
 def build_model(name: str, kwargs: dict[str, Any], grid_size: int) -> tuple[nn.Module, dict[str, Any]]:
-    """``models.build`` with the grid size filled in for models that fix their input size."""
+    """``models.build`` with the grid size filled in for models that fix their input size; a bad build
+    argument is a TrainConfigError naming model_kwargs."""
+    try:
+        return _build_model(name, kwargs, grid_size)
+    except (TypeError, ValueError) as exc:
+        raise TrainConfigError(f"model_kwargs {kwargs} for {name}: {exc}") from None
+
+
+def _build_model(name: str, kwargs: dict[str, Any], grid_size: int) -> tuple[nn.Module, dict[str, Any]]:
     kwargs = dict(kwargs)
     if "input_size" not in kwargs:
         try:  # models whose parameters depend on the grid size take it; build once, at the right size
@@ -597,15 +608,20 @@ class Trainer:
         last = self.ckpt_dir / "last.pt"
         if resume and not last.exists():
             raise FileNotFoundError(f"{last}: nothing to resume (no checkpoint yet)")
-        self.state = torch.load(last, map_location="cpu", weights_only=False) if resume else None
+        self.state = read_checkpoint(last) if resume else None
+        if self.state is not None and self.state.get("model_name") != config.model:
+            raise TrainConfigError(
+                f"{last}: holds model {self.state.get('model_name')!r}, the run's configuration says "
+                f"{config.model!r}"
+            )
         self.train_seconds = float(self.state.get("train_seconds", 0.0)) if self.state else 0.0
-        if self.rt.main:
-            self.ckpt_dir.mkdir(parents=True, exist_ok=True)
-            (self.run / "config.toml").write_text(config.to_toml())
         seed_everything(config.seed + self.rt.rank)
         self.train_set, self.val_set = self._datasets()
         grid = int(self.train_set.grid["grid_size"])
         self.model, self.model_kwargs = build_model(config.model, config.model_kwargs, grid)
+        if self.rt.main:  # only once data and model are known to work: a failed start leaves no run behind
+            self.ckpt_dir.mkdir(parents=True, exist_ok=True)
+            (self.run / "config.toml").write_text(config.to_toml())
         self.error_mode = has_error_mode(self.model)
         self.model.to(self.rt.device)
         self.net: nn.Module = self.model
@@ -702,6 +718,11 @@ class Trainer:
             step = self._epoch(stage, epoch, step, optimizer, mine)
             val_loss = self.validate(stage)
             self.train_seconds += time.perf_counter() - started  # training and validation, no start-up
+            if len(self.val_set) and not math.isfinite(val_loss):
+                raise TrainingDiverged(
+                    f"validation loss is {val_loss} after epoch {epoch + 1} of stage {stage} (step {step}); "
+                    f"stopping, {self._last_good()}"
+                )
             improved = len(self.val_set) == 0 or val_loss < best
             best = val_loss if improved else best
             if self.log:  # before the checkpoint: a resume drops rows newer than its checkpoint
@@ -752,12 +773,14 @@ class Trainer:
         if self.rt.distributed:
             torch.distributed.all_reduce(ok, op=torch.distributed.ReduceOp.MIN)
         if ok.item() < 1:
-            last = self.ckpt_dir / "last.pt"
-            kept = f"the last good checkpoint is {last}" if last.exists() else "no checkpoint was written yet"
             raise TrainingDiverged(
                 f"loss is {loss.item()} at step {step + 1} (stage {stage}, epoch {epoch + 1}, "
-                f"iteration {i + 1}); stopping, {kept}"
+                f"iteration {i + 1}); stopping, {self._last_good()}"
             )
+
+    def _last_good(self) -> str:
+        last = self.ckpt_dir / "last.pt"
+        return f"the last good checkpoint is {last}" if last.exists() else "no checkpoint was written yet"
 
     @torch.no_grad()
     def validate(self, stage: str) -> float:
@@ -856,26 +879,67 @@ def load_trained(
         path = path / "best.pt" if (path / "best.pt").exists() else path / "model.safetensors"
     if not path.exists():
         raise FileNotFoundError(f"{path}: no checkpoint")
+    if not path.is_file():
+        raise CheckpointError(f"{path}: not a checkpoint file")
     if path.suffix == ".safetensors":
-        from safetensors import safe_open
-        from safetensors.torch import load_file
-
-        with safe_open(str(path), "pt") as fh:
-            meta = fh.metadata() or {}
-        if "model_name" not in meta:
-            raise ValueError(f"{path}: no model_name in the safetensors metadata")
-        info = {"model_name": meta["model_name"], "model_kwargs": json.loads(meta.get("model_kwargs", "{}"))}
-        weights = load_file(str(path), device=str(map_location))
+        info, weights = _read_safetensors(path, map_location)
     else:
-        info = torch.load(path, map_location=map_location, weights_only=False)
-        weights = info["model"]
-    model = models.build(info["model_name"], **info["model_kwargs"])
-    model.load_state_dict(weights)
+        info = read_checkpoint(path, map_location)
+        weights = info.get("model")
+    name, kwargs = info.get("model_name"), info.get("model_kwargs", {})
+    if not isinstance(name, str) or not isinstance(kwargs, dict) or not isinstance(weights, dict):
+        raise CheckpointError(f"{path}: not a train-models checkpoint (no model name, arguments and weights)")
+    if name not in models.names():
+        raise CheckpointError(
+            f"{path}: model {name!r} is not registered here (known: {', '.join(models.names())})"
+        )
+    try:
+        model = models.build(name, **kwargs)
+        model.load_state_dict(weights)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"{path}: its weights do not fit model {name!r} ({first})") from None
     model.eval()
     info = {k: v for k, v in info.items() if k not in ("model", "optimizer", "rng")}
     info["path"] = str(path)
     info["n_params"] = sum(p.numel() for p in model.parameters())
     return model, info
+
+
+class CheckpointError(GridgenError, ValueError):
+    """A checkpoint file is unreadable, foreign or does not fit its model; the message names the file."""
+
+
+def read_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """torch.load of a checkpoint, with a one-line error for a truncated, garbage or foreign file."""
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as exc:  # noqa: BLE001 - unpickling garbage raises anything
+        raise CheckpointError(
+            f"{path}: unreadable checkpoint (truncated or not a torch file: {exc})"
+        ) from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: not a train-models checkpoint (holds a {type(state).__name__})")
+    return state
+
+
+def _read_safetensors(path: Path, map_location: str | torch.device) -> tuple[dict[str, Any], dict]:
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    try:
+        with safe_open(str(path), "pt") as fh:
+            meta = fh.metadata() or {}
+        weights = load_file(str(path), device=str(map_location))
+    except Exception as exc:  # noqa: BLE001 - safetensors raises its own error types for damaged files
+        raise CheckpointError(f"{path}: unreadable safetensors file ({exc})") from None
+    if "model_name" not in meta:
+        raise CheckpointError(f"{path}: no model_name in the safetensors metadata")
+    try:
+        kwargs = json.loads(meta.get("model_kwargs", "{}"))
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{path}: model_kwargs in its metadata is not JSON ({exc})") from None
+    return {"model_name": meta["model_name"], "model_kwargs": kwargs}, weights
 
 
 RUN_FILES = ("config.toml", "log.csv", "val.csv", "best.pt", "model.safetensors", "model.json")

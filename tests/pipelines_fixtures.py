@@ -94,8 +94,11 @@ def write_dataset(root: Path, n_logs: int = 4, n_frames: int = 30, size: int = 1
 class TinyPredictor(nn.Module):
     """A one-layer recurrent conv predictor following the model contract (errors like PredNet's E_l)."""
 
-    def __init__(self, channels: int = 4, delay_s: float = 0.0, nan_after: int = -1) -> None:
+    def __init__(
+        self, channels: int = 4, delay_s: float = 0.0, nan_after: int = -1, nan_in_eval: bool = False
+    ) -> None:
         super().__init__()
+        self.nan_in_eval = nan_in_eval
         self.channels = channels
         self.inp = nn.Conv2d(2 + channels, channels, 3, padding=1)
         self.out = nn.Conv2d(channels, 2, 3, padding=1)
@@ -121,6 +124,8 @@ class TinyPredictor(nn.Module):
             self.calls += 1
             if 0 <= self.nan_after < self.calls:
                 out, err = out * float("nan"), err * float("nan")
+        elif self.nan_in_eval:
+            out, err = out * float("nan"), err * float("nan")
         return (out, err) if return_errors else out
 
 

@@ -1,0 +1,304 @@
+"""The train-models half of the broken-input corpus: every command against the inputs and faults users hit.
+
+Each case runs the real CLI and asserts the exit code, one line naming the file or option and the problem,
+no traceback, and no ``.partial`` file left anywhere it could be.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from pipelines_fixtures import TINY, one_torch_thread, registered_test_models, write_dataset, write_shard  # noqa: F401  (autouse fixtures)
+from typer.testing import CliRunner
+
+from pipelines.cli import app
+from pipelines.train import save_weights
+
+runner = CliRunner()
+TINY_CONFIG = "epochs = 1\niterations = 2\nnum_workers = 0\nprogress = false\nlog_every = 1\n"
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """Shards, a trained tiny run, and a folder of damaged inputs made from them."""
+    root = tmp_path_factory.mktemp("world")
+    shards = write_dataset(root / "shards", n_logs=4, n_frames=30, size=16)
+    (root / "tiny.toml").write_text(TINY_CONFIG)
+    run = root / "run"
+    result = runner.invoke(
+        app,
+        [
+            "fit",
+            "--data",
+            str(shards),
+            "--model",
+            TINY,
+            "--out",
+            str(run),
+            "--config",
+            str(root / "tiny.toml"),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    bad = root / "bad"
+    bad.mkdir()
+    (bad / "garbage.h5").write_bytes(b"not an HDF5 file at all" * 10)
+    (bad / "garbage.pt").write_bytes(b"\x80\x04garbage")
+    whole = (run / "best.pt").read_bytes()
+    (bad / "truncated.pt").write_bytes(whole[: len(whole) // 2])
+    torch.save({"weights": 1}, bad / "foreign.pt")
+    torch.save([1, 2, 3], bad / "list.pt")
+    state = torch.load(run / "best.pt", weights_only=False)
+    torch.save({**state, "model_name": "convlstm", "model_kwargs": {}}, bad / "mislabelled.pt")
+    torch.save({**state, "model_name": "no_such_model"}, bad / "unknown_model.pt")
+    (bad / "garbage.safetensors").write_bytes(b"\x08\x00\x00\x00\x00\x00\x00\x00{}garbage")
+    save_weights({"w": torch.zeros(2)}, TINY, {}, bad / "tmp.safetensors")
+    from safetensors.torch import save_file
+
+    save_file({"w": torch.zeros(2)}, str(bad / "nometa.safetensors"))
+    (bad / "empty").mkdir()
+    (bad / "mixed").mkdir()
+    write_shard(bad / "mixed" / "a.h5", "a", 25, size=16)
+    write_shard(bad / "mixed" / "b.h5", "b", 25, size=32)
+    (bad / "report").mkdir()
+    (bad / "report" / "metrics.json").write_text("{not json")
+    (bad / "a_file").write_text("x")
+    (bad / "bad.toml").write_text("epochs = = 1\n")
+    last = run / "checkpoints" / "last.pt"
+    for name, data in (("truncated_last", last.read_bytes()[:100]), ("garbage_last", b"junk")):
+        copy = root / name
+        shutil.copytree(run, copy)
+        (copy / "checkpoints" / "last.pt").write_bytes(data)
+    return {"root": root, "shards": shards, "run": run, "bad": bad}
+
+
+def _fill(args: list[str], world: dict, case: str) -> list[str]:
+    """Replace {shards}, {run}, {bad}, {root} and {out} (a fresh folder per case) placeholders."""
+    out = world["root"] / "out" / case.replace(" ", "_")
+    names = {k: str(v) for k, v in world.items()} | {"out": str(out)}
+    return [a.format(**names) for a in args]
+
+
+FIT = ["fit", "--model", TINY, "--config", "{root}/tiny.toml"]
+EVALUATE = ["evaluate", "--data", "{shards}", "--out", "{out}"]
+PREDICT = ["predict", "--input", "{shards}/2011_09_26_drive_0001_sync.h5", "--out", "{out}.h5"]
+
+CASES = {
+    # fit: data
+    "fit missing data": (FIT + ["--data", "{root}/nowhere", "--out", "{out}"], 2, "nowhere: no such file"),
+    "fit empty folder": (FIT + ["--data", "{bad}/empty", "--out", "{out}"], 2, "empty: no shards (*.h5)"),
+    "fit non-HDF5 shard": (FIT + ["--data", "{bad}/garbage.h5", "--out", "{out}"], 2, "garbage.h5"),
+    "fit mixed grid sizes": (FIT + ["--data", "{bad}/mixed", "--out", "{out}"], 2, "grid_size"),
+    "fit too long window": (
+        FIT + ["--data", "{shards}", "--out", "{out}", "window=31"],
+        2,
+        "no training windows",
+    ),
+    # fit: configuration
+    "fit negative seed": (FIT + ["--data", "{shards}", "--out", "{out}", "seed=-1"], 2, "seed must be in"),
+    "fit negative split seed": (
+        FIT + ["--data", "{shards}", "--out", "{out}", "split_seed=-4"],
+        2,
+        "split_seed",
+    ),
+    "fit unknown model kwarg": (
+        FIT + ["--data", "{shards}", "--out", "{out}", "model_kwargs.wings=2"],
+        2,
+        "model_kwargs {'wings': 2}",
+    ),
+    "fit unknown model": (
+        ["fit", "--data", "{shards}", "--out", "{out}", "--model", "gpt"],
+        2,
+        "model must be",
+    ),
+    "fit baseline": (
+        ["fit", "--data", "{shards}", "--out", "{out}", "--model", "flow"],
+        2,
+        "nothing to train",
+    ),
+    "fit unknown key": (
+        FIT + ["--data", "{shards}", "--out", "{out}", "epochz=3"],
+        2,
+        "unknown key 'epochz'",
+    ),
+    "fit bad value": (
+        FIT + ["--data", "{shards}", "--out", "{out}", "epochs=lots"],
+        2,
+        "epochs must be an integer",
+    ),
+    "fit bad override": (FIT + ["--data", "{shards}", "--out", "{out}", "epochs"], 2, "expected key=value"),
+    "fit missing config": (
+        ["fit", "--data", "{shards}", "--out", "{out}", "--config", "{root}/none.toml"],
+        2,
+        "none.toml: no such configuration file",
+    ),
+    "fit bad TOML": (
+        ["fit", "--data", "{shards}", "--out", "{out}", "--config", "{bad}/bad.toml"],
+        2,
+        "bad.toml: not valid TOML",
+    ),
+    "fit unknown preset": (
+        FIT + ["--data", "{shards}", "--out", "{out}", "--preset", "fast"],
+        2,
+        "unknown preset",
+    ),
+    # fit: the run folder
+    "fit out is a file": (FIT + ["--data", "{shards}", "--out", "{bad}/a_file"], 2, "a_file: is a file"),
+    "fit over a run": (FIT + ["--data", "{shards}", "--out", "{run}"], 2, "holds a run"),
+    "fit resume truncated last.pt": (
+        ["fit", "--out", "{root}/truncated_last", "--resume"],
+        2,
+        "unreadable checkpoint",
+    ),
+    "fit resume garbage last.pt": (
+        ["fit", "--out", "{root}/garbage_last", "--resume"],
+        2,
+        "last.pt: unreadable",
+    ),
+    "fit resume nothing": (["fit", "--out", "{root}/nothing", "--resume"], 2, "config.toml"),
+    "fit resume changed": (["fit", "--out", "{run}", "--resume", "seed=5"], 2, "seed differ"),
+    "fit nan in validation": (
+        FIT + ["--data", "{shards}", "--out", "{out}", "model_kwargs.nan_in_eval=true"],
+        2,
+        "validation loss is nan after epoch 1 of stage t+1",
+    ),
+    # evaluate: checkpoints
+    "evaluate garbage .pt": (
+        EVALUATE + ["--checkpoint", "{bad}/garbage.pt"],
+        2,
+        "garbage.pt: unreadable checkpoint",
+    ),
+    "evaluate truncated .pt": (
+        EVALUATE + ["--checkpoint", "{bad}/truncated.pt"],
+        2,
+        "truncated.pt: unreadable",
+    ),
+    "evaluate foreign .pt": (
+        EVALUATE + ["--checkpoint", "{bad}/foreign.pt"],
+        2,
+        "not a train-models checkpoint",
+    ),
+    "evaluate list .pt": (EVALUATE + ["--checkpoint", "{bad}/list.pt"], 2, "holds a list"),
+    "evaluate mislabelled .pt": (
+        EVALUATE + ["--checkpoint", "{bad}/mislabelled.pt"],
+        2,
+        "do not fit model 'convlstm'",
+    ),
+    "evaluate unknown model .pt": (
+        EVALUATE + ["--checkpoint", "{bad}/unknown_model.pt"],
+        2,
+        "not registered",
+    ),
+    "evaluate garbage safetensors": (
+        EVALUATE + ["--checkpoint", "{bad}/garbage.safetensors"],
+        2,
+        "garbage.safetensors: unreadable safetensors",
+    ),
+    "evaluate safetensors without name": (
+        EVALUATE + ["--checkpoint", "{bad}/nometa.safetensors"],
+        2,
+        "no model_name",
+    ),
+    "evaluate safetensors of other weights": (
+        EVALUATE + ["--checkpoint", "{bad}/tmp.safetensors"],
+        2,
+        "do not fit model",
+    ),
+    "evaluate missing checkpoint": (
+        EVALUATE + ["--checkpoint", "{root}/none.pt"],
+        2,
+        "none.pt: no checkpoint",
+    ),
+    "evaluate empty run folder": (
+        EVALUATE + ["--checkpoint", "{bad}/empty"],
+        2,
+        "model.safetensors: no checkpoint",
+    ),
+    # evaluate: data and options
+    "evaluate non-HDF5 data": (
+        ["evaluate", "--checkpoint", "{run}", "--data", "{bad}/garbage.h5", "--out", "{out}"],
+        2,
+        "garbage.h5",
+    ),
+    "evaluate missing data": (
+        ["evaluate", "--checkpoint", "{run}", "--data", "{root}/gone", "--out", "{out}"],
+        2,
+        "gone: no such file",
+    ),
+    "evaluate horizon 0": (EVALUATE + ["--checkpoint", "{run}", "--horizon", "0"], 2, "horizon"),
+    "evaluate bad similarity": (EVALUATE + ["--checkpoint", "{run}", "--similarity", "cosine"], 2, "cosine"),
+    "evaluate bad device": (EVALUATE + ["--checkpoint", "{run}", "--device", "tpu"], 2, "device must be"),
+    # predict
+    "predict garbage checkpoint": (
+        PREDICT + ["--checkpoint", "{bad}/garbage.pt"],
+        2,
+        "garbage.pt: unreadable",
+    ),
+    "predict mislabelled checkpoint": (PREDICT + ["--checkpoint", "{bad}/mislabelled.pt"], 2, "do not fit"),
+    "predict non-HDF5 input": (
+        ["predict", "--checkpoint", "{run}", "--input", "{bad}/garbage.h5", "--out", "{out}.h5"],
+        2,
+        "garbage.h5",
+    ),
+    "predict missing input": (
+        ["predict", "--checkpoint", "{run}", "--input", "{root}/none.h5", "--out", "{out}.h5"],
+        2,
+        "none.h5",
+    ),
+    "predict out in a file": (
+        PREDICT[:3] + ["--out", "{bad}/a_file/x.h5", "--checkpoint", "{run}"],
+        2,
+        "a_file",
+    ),
+    "predict horizon 0": (PREDICT + ["--checkpoint", "{run}", "--horizon", "-1"], 2, "must be >= 1"),
+    # compare and config
+    "compare no report": (["compare", "{bad}/empty"], 2, "empty: no metrics.json"),
+    "compare garbage report": (["compare", "{bad}/report"], 2, "metrics.json: not a metrics.json"),
+    "config unknown preset": (["config", "--preset", "slow"], 2, "unknown preset 'slow'"),
+    "config bad override": (["config", "window=short"], 2, "window must be an integer"),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_broken_input(world, case):
+    args, code, message = CASES[case]
+    before = set(Path.cwd().glob("*.partial"))
+    result = runner.invoke(app, _fill(args, world, case))
+    output = result.output.strip()
+    assert result.exit_code == code, output
+    assert "Traceback" not in output and len(output.splitlines()) == 1, output
+    assert output.startswith("error: ") and message in output, output
+    if args[0] == "fit" and "{out}" in args and "nan" not in case:  # a failed start leaves no run behind
+        assert not (world["root"] / "out" / case.replace(" ", "_") / "config.toml").exists()
+    partials = [p for p in world["root"].rglob("*") if p.name.endswith(".partial") or ".tmp" in p.name]
+    assert not partials and set(Path.cwd().glob("*.partial")) == before
+
+
+def test_the_corpus_covers_every_command():
+    assert {args[0] for args, _, _ in CASES.values()} == {"fit", "evaluate", "predict", "compare", "config"}
+    assert len(CASES) >= 45
+
+
+def test_an_unforeseen_error_is_one_line_with_exit_1(world, monkeypatch):
+    import pipelines.evaluate
+
+    def broken(*args, **kwargs):
+        raise ZeroDivisionError("a bug")
+
+    monkeypatch.setattr(pipelines.evaluate, "evaluate", broken)
+    result = runner.invoke(
+        app, ["evaluate", "--checkpoint", str(world["run"]), "--data", str(world["shards"])]
+    )
+    assert result.exit_code == 1 and result.output.strip() == "error: unexpected ZeroDivisionError: a bug"
+
+
+def test_a_truncated_metrics_file_names_itself(world, tmp_path):
+    report = tmp_path / "r"
+    report.mkdir()
+    (report / "metrics.json").write_text(json.dumps({"meta": {}}))
+    result = runner.invoke(app, ["compare", str(report)])
+    assert result.exit_code == 2 and "metrics.json: not a metrics.json" in result.output
