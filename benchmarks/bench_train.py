@@ -22,8 +22,9 @@ from torch.utils.data import DataLoader
 import models
 from gridgen.config import GridConfig
 from gridgen.shards import ShardWriter
+from pipelines.config import TrainConfig
 from pipelines.data import GridSequences, collate_windows
-from pipelines.train import TrainConfig, build_model, has_error_mode, stage_loss
+from pipelines.train import build_model, has_error_mode, stage_loss
 
 
 def write_shards(root: Path, size: int, n_logs: int = 3, n_frames: int = 120) -> Path:
@@ -63,7 +64,7 @@ def step_time(name: str, dataset: GridSequences, stage: str, steps: int) -> tupl
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     config = TrainConfig(model=name)
     frames = dataset[0]["frames"][None]
-    errors = has_error_mode(model)
+    errors = has_error_mode(name)
     times = []
     for _ in range(steps + 1):
         start = time.perf_counter()
@@ -81,7 +82,7 @@ def loader_share(name: str, dataset: GridSequences, steps: int) -> float:
     model, _ = build_model(name, models.info(name).preset_kwargs("quick"), size)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     config = TrainConfig(model=name)
-    errors = has_error_mode(model)
+    errors = has_error_mode(name)
     loader = DataLoader(
         dataset, batch_size=1, sampler=list(range(steps + 1)), num_workers=2, collate_fn=collate_windows
     )

@@ -24,7 +24,8 @@ from pathlib import Path
 import torch
 
 import models
-from pipelines.train import TrainConfig, build_model, stage_loss
+from pipelines.config import TrainConfig
+from pipelines.train import build_model, stage_loss
 
 FULL_PROTOCOL_STEPS = 2 * 100 * 500
 

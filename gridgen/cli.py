@@ -1,6 +1,6 @@
 """The ``gridgen`` command: synthesise logs, convert logs to shards, inspect shards.
 
-The commands only parse arguments and call library functions (``gridgen.convert``, ``gridgen.inspect``,
+The commands only parse arguments and call library functions (``gridgen.convert``, ``gridgen.shard_info``,
 ``gridgen.render``, ``gridgen.synth``) that the tests also call directly.
 """
 
@@ -16,12 +16,19 @@ from typing import Annotated
 import typer
 
 from gridgen import __version__
-from gridgen.config import ConfigError, GridConfig, load_config
-from gridgen.errors import GridgenError
+from gridgen.config import GridConfig, load_config
+from gridgen.errors import GridgenError, UsageError, one_line_errors, type_and_line
+
+EXIT_CODES_HELP = (
+    "Exit status: 0 done; 2 a refused option, flag or configuration value; 1 data that cannot be used "
+    "(a log, shard or output folder), a log that failed to convert, or an unforeseen failure. Errors are one "
+    "line on stderr."
+)
 
 app = typer.Typer(
     name="gridgen",
     help="Turn LiDAR logs into evidential (Dempster-Shafer) occupancy-grid shards.",
+    epilog=EXIT_CODES_HELP,
     no_args_is_help=True,
     rich_markup_mode="rich",
     pretty_exceptions_enable=False,
@@ -73,33 +80,19 @@ def main(
     warnings.simplefilter("ignore", RuntimeWarning)
 
 
-def _fail(message: str, code: int = 2) -> None:
-    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code)
-
-
-def _one_line(exc: BaseException) -> str:
-    """An unexpected exception as ``Type: first line`` for a one-line error."""
-    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
-
-
 def _parse_sets(values: list[str] | None) -> dict[str, str]:
     overrides = {}
     for item in values or []:
         key, sep, value = item.partition("=")
         if not sep:
-            _fail(f"--set {item!r}: expected section.field=value")
+            raise UsageError(f"--set {item!r}: expected section.field=value")
         overrides[key.strip()] = value.strip()
     return overrides
 
 
 def _config(config_file: Path | None, sets: list[str] | None, preset: str | None = None) -> GridConfig:
-    try:
-        return load_config(config_file, _parse_sets(sets), preset=preset)
-    except ConfigError as exc:
-        _fail(str(exc))
-        raise  # unreachable: _fail exits
+    """The grid configuration of the options; a ConfigError (a usage error) names the bad value."""
+    return load_config(config_file, _parse_sets(sets), preset=preset)
 
 
 ConfigOpt = Annotated[
@@ -144,7 +137,8 @@ def synth(
         SynthFormat.mcap: synth_mod.synthesize_mcap,
         SynthFormat.rosbag1: synth_mod.synthesize_rosbag1,
     }
-    with tqdm(total=drives * frames, unit="sweep", desc="synth", disable=quiet, leave=False) as bar:
+    bar = tqdm(total=drives * frames, unit="sweep", desc="synth", disable=quiet, leave=False)
+    with one_line_errors(), bar:
         paths = writers[fmt](out, drives=drives, frames=frames, seed=seed, progress=bar.update)
     for path in paths:
         typer.echo(str(path))
@@ -238,12 +232,25 @@ def convert(
     from gridgen.sources import formats as known_formats
     from gridgen.sources.base import SourceOptions
 
-    config = _config(config_file, sets, preset)
-    if fmt is not None and fmt not in known_formats():
-        _fail(f"--format {fmt!r} is not a known format; known: {', '.join(known_formats())}")
-    if address and executor is not Executor.ray:
-        _fail("--address is only used with --executor ray")
-    try:
+    def show(result) -> None:
+        if result.status == "failed":  # failures are printed even with --quiet or --json (on stderr)
+            typer.secho(f"failed     {result.log}: {result.error}", fg=typer.colors.RED, err=True)
+            return
+        if quiet or as_json:
+            return
+        line = f"{result.status:<10} {result.log}: {result.frames} frames"
+        if result.status == "converted":
+            line += f" in {result.seconds:.1f} s ({result.frames / max(result.seconds, 1e-9):.0f} frames/s)"
+        typer.echo(line + (f" -> {result.shard}" if result.shard else ""))
+        for message in result.frame_errors:
+            typer.secho(f"  skipped  {message}", fg=typer.colors.YELLOW, err=True)
+
+    with one_line_errors():
+        config = _config(config_file, sets, preset)
+        if fmt is not None and fmt not in known_formats():
+            raise UsageError(f"--format {fmt!r} is not a known format; known: {', '.join(known_formats())}")
+        if address and executor is not Executor.ray:
+            raise UsageError("--address is only used with --executor ray")
         source = SourceOptions(
             poses=poses.value,
             nominal_rate_hz=10.0 if nominal_rate is None else nominal_rate,
@@ -267,26 +274,7 @@ def convert(
             executor=executor.value,
             ray_address=address,
         )
-    except ValueError as exc:
-        _fail(str(exc))
-
-    def show(result) -> None:
-        if result.status == "failed":  # failures are printed even with --quiet or --json (on stderr)
-            typer.secho(f"failed     {result.log}: {result.error}", fg=typer.colors.RED, err=True)
-            return
-        if quiet or as_json:
-            return
-        line = f"{result.status:<10} {result.log}: {result.frames} frames"
-        if result.status == "converted":
-            line += f" in {result.seconds:.1f} s ({result.frames / max(result.seconds, 1e-9):.0f} frames/s)"
-        typer.echo(line + (f" -> {result.shard}" if result.shard else ""))
-        for message in result.frame_errors:
-            typer.secho(f"  skipped  {message}", fg=typer.colors.YELLOW, err=True)
-
-    try:
         results = run_convert(inputs, options, on_result=show, progress=not (quiet or as_json))
-    except GridgenError as exc:
-        _fail(str(exc))
     report = summary(results)
     if as_json:
         typer.echo(json.dumps(report, indent=2))
@@ -319,16 +307,16 @@ def inspect(
     fps: Annotated[float, typer.Option(min=0.1, help="Frames per second of --animate.")] = 10.0,
 ) -> None:
     """Summarise, verify or draw a shard."""
-    from gridgen import inspect as inspect_mod
     from gridgen import render as render_mod
+    from gridgen import shard_info
 
-    if not shard.exists():
-        _fail(f"{shard}: no such file")
-    if shard.is_dir():
-        _fail(f"{shard}: is a directory; give a shard file (.h5)", code=1)
-    try:
+    with one_line_errors(lambda exc: f"{shard}: cannot read: {type_and_line(exc)}"):  # a damaged file
+        if not shard.exists():
+            raise GridgenError(f"{shard}: no such file")
+        if shard.is_dir():
+            raise GridgenError(f"{shard}: is a directory; give a shard file (.h5)")
         if verify:
-            result = inspect_mod.verify(shard)
+            result = shard_info.verify(shard)
             if as_json:
                 typer.echo(
                     json.dumps(
@@ -349,16 +337,12 @@ def inspect(
             if not result.ok:
                 raise typer.Exit(1)
         else:
-            info = inspect_mod.summarize(shard)
-            typer.echo(json.dumps(info, indent=2) if as_json else inspect_mod.format_summary(info))
+            info = shard_info.summarize(shard)
+            typer.echo(json.dumps(info, indent=2) if as_json else shard_info.format_summary(info))
         if render is not None:
             typer.echo(f"wrote {render_mod.render_frame(shard, render, frame)}", err=as_json)
         if animate is not None:
             typer.echo(f"wrote {render_mod.render_animation(shard, animate, fps)}", err=as_json)
-    except GridgenError as exc:
-        _fail(str(exc), code=1)
-    except (OSError, ValueError, KeyError, TypeError, RuntimeError) as exc:  # a damaged file: one line
-        _fail(f"{shard}: cannot read: {_one_line(exc)}", code=1)
 
 
 @app.command(rich_help_panel="Shards")
@@ -393,22 +377,19 @@ def export(
         for bar in bars:
             bar.close()
 
+    named = ", ".join(map(str, shards))
     try:
-        summary = export_mcap(
-            shards,
-            out,
-            predictions=predictions or (),
-            points=points or (),
-            progress=lambda n: bars[0].update(n),
-            on_total=start,
-        )
-    except GridgenError as exc:
+        with one_line_errors(lambda exc: f"{named}: cannot export: {type_and_line(exc)}"):
+            summary = export_mcap(
+                shards,
+                out,
+                predictions=predictions or (),
+                points=points or (),
+                progress=lambda n: bars[0].update(n),
+                on_total=start,
+            )
+    finally:
         stop()
-        _fail(str(exc), code=1)
-    except Exception as exc:  # noqa: BLE001 - anything unforeseen is still one line, never a traceback
-        stop()
-        _fail(f"{', '.join(map(str, shards))}: cannot export: {_one_line(exc)}", code=1)
-    stop()
     if not quiet:
         typer.echo(f"wrote {summary.path}: {summary.frames} frames")
         for topic, count in summary.topics.items():
@@ -423,7 +404,8 @@ def config(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of TOML.")] = False,
 ) -> None:
     """Print the effective grid configuration (preset, file and --set applied) as TOML."""
-    cfg = _config(config_file, sets, preset)
+    with one_line_errors():
+        cfg = _config(config_file, sets, preset)
     typer.echo(json.dumps(cfg.to_dict(), indent=2) if as_json else cfg.to_toml())
 
 
@@ -433,7 +415,9 @@ def formats() -> None:
     from gridgen.sources import formats as list_formats
     from gridgen.sources import source_class
 
-    for name in list_formats():
+    with one_line_errors():  # a reader module that fails to import is an error, not a missing format
+        names = list_formats()
+    for name in names:
         doc = (source_class(name).__doc__ or "").strip().splitlines()[0]
         typer.echo(f"{name:<18} {doc}")
 

@@ -13,6 +13,8 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from gridgen.errors import UsageError
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
@@ -23,7 +25,7 @@ GROUND_METHODS = ("mrf", "band", "ransac", "mrf_reference")
 FREE_SPACE_METHODS = ("ray", "reference", "reference_samples")
 
 
-class ConfigError(ValueError):
+class ConfigError(UsageError):
     """A configuration value is invalid; the message names the field."""
 
 
@@ -224,13 +226,7 @@ def load_config(
 
     config = preset_config(preset) if preset is not None else GridConfig()
     if path is not None:
-        path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text())
-        except FileNotFoundError as exc:
-            raise ConfigError(f"{path}: no such configuration file") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+        data = read_toml(path)
         try:
             config = _merge(config, data)
         except ConfigError as exc:
@@ -254,37 +250,67 @@ def _merge(config: GridConfig, data: dict[str, Any]) -> GridConfig:
         for key, value in values.items():
             if key not in known:
                 raise ConfigError(f"unknown field {section_name}.{key} (known: {', '.join(known)})")
-            typed[key] = _coerce(f"{section_name}.{key}", value, type(getattr(section, key)))
+            typed[key] = coerce_value(f"{section_name}.{key}", value, getattr(section, key))
         updates[section_name] = replace(section, **typed)
     return replace(config, **updates)
 
 
-def _coerce(name: str, value: Any, expected: type) -> Any:
-    if expected is bool:
+TRUE_WORDS = ("true", "yes", "1")
+FALSE_WORDS = ("false", "no", "0")
+
+
+def coerce_value(name: str, value: Any, default: Any, error: type[Exception] | None = None) -> Any:
+    """``value`` checked against the type of ``default``: the one coercion of ``key=value`` and file values
+    for both the grid and the training configuration (a bool takes true/false/yes/no/1/0, an integer or a
+    number also a numeric string, a string also a number, a list also "a,b,c"); ``error`` (default
+    ``ConfigError``) names ``name`` when it does not fit."""
+    error = error or ConfigError
+    if isinstance(default, bool):
         if isinstance(value, bool):
             return value
-        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
-            return value.lower() in ("true", "1", "yes")
-        raise ConfigError(f"{name} must be true or false, got {value!r}")
-    if expected is int:
-        if isinstance(value, bool) or not isinstance(value, (int, str)):
-            raise ConfigError(f"{name} must be an integer, got {value!r}")
+        word = str(value).lower() if isinstance(value, (str, int)) else None
+        if word in TRUE_WORDS or word in FALSE_WORDS:
+            return word in TRUE_WORDS
+        raise error(f"{name} must be true or false, got {value!r}")
+    if isinstance(default, (int, float)):  # an int field takes no float, a float field takes an int
+        convert, what = (int, "an integer") if isinstance(default, int) else (float, "a number")
+        accepted = (int, str) if convert is int else (int, float, str)
         try:
-            return int(value)
-        except ValueError as exc:
-            raise ConfigError(f"{name} must be an integer, got {value!r}") from exc
-    if expected is float:
-        if isinstance(value, bool):
-            raise ConfigError(f"{name} must be a number, got {value!r}")
-        try:
-            return float(value)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"{name} must be a number, got {value!r}") from exc
-    if expected is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{name} must be a string, got {value!r}")
-        return value
+            if isinstance(value, bool) or not isinstance(value, accepted):
+                raise ValueError(value)
+            return convert(value)
+        except ValueError:
+            raise error(f"{name} must be {what}, got {value!r}") from None
+    if isinstance(default, str):
+        if isinstance(value, bool) or not isinstance(value, (str, int, float)):
+            raise error(f"{name} must be a string, got {value!r}")
+        return str(value)
+    if isinstance(default, (list, tuple)):
+        if isinstance(value, str):
+            value = [v for v in value.split(",") if v]
+        if not isinstance(value, (list, tuple)):
+            raise error(f"{name} must be a list, got {value!r}")
+        if default:
+            return [coerce_value(f"{name}[{i}]", v, default[0], error) for i, v in enumerate(value)]
+        return list(value)
+    if isinstance(default, dict):
+        if not isinstance(value, dict):
+            raise error(f"{name} must be a table, got {value!r}")
+        return dict(value)
     return value
+
+
+def read_toml(path: str | Path, error: type[Exception] | None = None) -> dict[str, Any]:
+    """The one file loader of both configurations: a TOML file as a dict; ``error`` (default
+    ``ConfigError``) names the file when it is missing or not TOML."""
+    error = error or ConfigError
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise error(f"{path}: no such configuration file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{path}: not valid TOML: {exc}") from None
 
 
 def _require(condition: bool, name: str, message: str) -> None:

@@ -8,7 +8,6 @@ matches both (and whose checksum in ``manifest.json`` still holds) and converts 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import time
@@ -21,20 +20,20 @@ from pathlib import Path
 import numpy as np
 
 from gridgen.config import GridConfig
-from gridgen.errors import FrameError, GridgenError, ReaderError, ShardError
+from gridgen.errors import FrameError, GridgenError, ReaderError, ShardError, UsageError
 from gridgen.frame import Frame
 from gridgen.shards import (
-    NO_SPACE_ERRNOS,
     SHARD_BOX_DTYPE,
     Shard,
     ShardWriter,
     check_integrity,
-    partial_path,
+    file_sha256,
+    read_manifest,
+    write_manifest,
 )
 from gridgen.sources import find_logs, source_class
 from gridgen.sources.base import LogSource, SourceOptions
 
-MANIFEST = "manifest.json"
 ON_ERROR = ("skip", "stop")
 EXECUTORS = ("process", "ray")
 
@@ -56,11 +55,11 @@ class ConvertOptions:
 
     def __post_init__(self) -> None:
         if self.on_error not in ON_ERROR:
-            raise ValueError(f"on_error must be one of {ON_ERROR}, got {self.on_error!r}")
+            raise UsageError(f"on_error must be one of {ON_ERROR}, got {self.on_error!r}")
         if self.executor not in EXECUTORS:
-            raise ValueError(f"executor must be one of {EXECUTORS}, got {self.executor!r}")
+            raise UsageError(f"executor must be one of {EXECUTORS}, got {self.executor!r}")
         if self.workers < 1:
-            raise ValueError("workers must be >= 1")
+            raise UsageError("workers must be >= 1")
 
 
 @dataclass
@@ -147,13 +146,13 @@ def convert(
 def _make_output(output: Path) -> None:
     """Create the output folder, or say in one line why it cannot be (a file, no permission)."""
     if output.exists() and not output.is_dir():
-        raise GridgenError(f"--output {output}: is a file, not a folder")
+        raise UsageError(f"--output {output}: is a file, not a folder")
     try:
         output.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise GridgenError(f"--output {output}: cannot create the folder: {exc.strerror or exc}") from None
+        raise UsageError(f"--output {output}: cannot create the folder: {exc.strerror or exc}") from None
     if not os.access(output, os.W_OK | os.X_OK):
-        raise GridgenError(f"--output {output}: the folder is not writable")
+        raise UsageError(f"--output {output}: the folder is not writable")
 
 
 def log_error(path: object, exc: BaseException) -> str:
@@ -258,14 +257,14 @@ def _run_ray(tasks: list[LogTask], options: ConvertOptions) -> Iterator[LogResul
     try:
         import ray
     except ImportError:
-        raise GridgenError("--executor ray needs Ray: pip install 'gridgen[ray]'") from None
+        raise UsageError("--executor ray needs Ray: pip install 'gridgen[ray]'") from None
     started_here = not ray.is_initialized()
     if started_here:
         try:
             ray.init(address=options.ray_address, include_dashboard=False, log_to_driver=False)
         except (ConnectionError, RuntimeError, ValueError) as exc:
             where = options.ray_address or "a new local instance"
-            raise GridgenError(f"cannot start or reach the Ray cluster at {where}: {exc}") from None
+            raise UsageError(f"cannot start or reach the Ray cluster at {where}: {exc}") from None
     try:
         remote = ray.remote(num_cpus=1)(convert_task)
         refs = {remote.remote(task, options): task for task in tasks}
@@ -404,46 +403,6 @@ def is_up_to_date(log: LogSource, options: ConvertOptions, manifest: dict) -> bo
         return not integrity
     recorded = manifest.get(log.name, {}).get("sha256")  # a v1 shard needs its manifest entry
     return isinstance(recorded, str) and recorded == file_sha256(path)
-
-
-def file_sha256(path: str | Path) -> str:
-    """SHA-256 of a file, read in 1 MiB blocks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def read_manifest(output: Path) -> dict:
-    """The output folder's manifest (log name → source, sha256, frames); empty when absent or unreadable."""
-    path = Path(output) / MANIFEST
-    try:
-        logs = json.loads(path.read_text())["logs"]
-    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError, IndexError):
-        return {}
-    if not isinstance(logs, dict):
-        return {}
-    return {name: entry for name, entry in logs.items() if isinstance(entry, dict)}
-
-
-def write_manifest(output: Path, logs: dict) -> None:
-    """Write the manifest atomically (temporary file, then rename)."""
-    path = Path(output) / MANIFEST
-    tmp = partial_path(path)
-    text = json.dumps({"format": "gridgen-manifest", "version": 1, "logs": logs}, indent=2, sort_keys=True)
-    try:
-        with open(tmp, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        reason = exc.strerror or str(exc)
-        if exc.errno in NO_SPACE_ERRNOS:
-            reason = f"no space left ({reason})"
-        raise GridgenError(f"{path}: cannot update the manifest: {reason}; the old one is kept") from None
 
 
 def _refuse_name_clashes(logs: list[LogSource]) -> None:

@@ -6,6 +6,8 @@ in place on float32 grids so that fusing one sweep allocates nothing.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numba
 import numpy as np
 
@@ -97,6 +99,39 @@ def age(m_o: np.ndarray, m_f: np.ndarray, alpha: float, dt_s: float, period_s: f
     out_f = np.array(m_f, dtype=np.float32, copy=True, ndmin=2)
     age_into(out_o, out_f, aging_factor(alpha, dt_s, period_s))
     return out_o.reshape(np.shape(m_o)), out_f.reshape(np.shape(m_f))
+
+
+OCCUPIED_THRESHOLD = 0.85
+"""Cells with pignistic P at least this are occupied (Image Similarity, MOBBM, shard summaries)."""
+FREE_THRESHOLD = 0.20
+"""Cells with P below this are free; in between, unknown."""
+
+LATTICE = 510  # P of uint8 masses is (255 + u_O − u_F) / 510: a multiple of 1/510
+_SNAP = 1e-4  # in units of 1/510: float32 rounding of u/255 moves P by less than 3e-5 of them
+
+
+def pignistic_of_masses(masses: Any) -> np.ndarray:
+    """P = m_O + ½(1 − m_O − m_F) for (…, 2, H, W) masses (channel 0 = m_O, 1 = m_F), as float64: the one
+    classification-grade pignistic (metrics, shard summaries).
+
+    uint8 masses (the shards' storage, value / 255) give P = (255 + u_O − u_F) / 510 exactly. Float
+    masses within float rounding of that lattice (the shards' masses after ``dequantize_masses``, or a
+    prediction that repeats them) snap to the same values, so a ground truth is classified exactly — P =
+    0.2 is unknown, not free — whichever way it was read, and a perfect prediction scores exactly 0.
+    Values farther than 2e-7 from a lattice point are left as they are.
+    """
+    raw = np.asarray(masses)
+    if raw.ndim < 3 or raw.shape[-3] != 2:
+        raise ValueError(f"masses must have shape (..., 2, H, W), got {raw.shape}")
+    if raw.dtype == np.uint8:
+        u = raw.astype(np.int32)
+        return (255 + u[..., 0, :, :] - u[..., 1, :, :]) / float(LATTICE)
+    m = raw.astype(np.float64, copy=False)
+    m_o, m_f = m[..., 0, :, :], m[..., 1, :, :]
+    p = m_o + 0.5 * (1.0 - m_o - m_f)
+    scaled = p * LATTICE
+    nearest = np.rint(scaled)
+    return np.where(np.abs(scaled - nearest) < _SNAP, nearest / LATTICE, p)
 
 
 def pignistic(m_o: np.ndarray, m_f: np.ndarray) -> np.ndarray:

@@ -1,10 +1,35 @@
-"""Precise exceptions: every message names the file, and the frame where there is one."""
+"""One error family: every error gridgen and pipelines raise on purpose derives from ``GridgenError``.
+
+Each kind carries the exit status the command lines use for it: ``UsageError`` (a bad option, flag or
+configuration value: exit 2) and everything else in the family (the data: a log, shard, checkpoint or run
+that cannot be used: exit 1). Messages name the file, and the frame where there is one.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
+EXIT_DATA = 1
+"""Exit status of a data error (and of an unforeseen failure): a file that cannot be used."""
+EXIT_USAGE = 2
+"""Exit status of a usage error: an option, flag or configuration value that is refused."""
+
 
 class GridgenError(Exception):
-    """Base class of every error gridgen raises on purpose."""
+    """Base of every error gridgen and pipelines raise on purpose; a data error unless a subclass says."""
+
+    exit_code: int = EXIT_DATA
+
+
+class UsageError(GridgenError, ValueError):
+    """An option, flag or configuration value is refused; the message names it."""
+
+    exit_code = EXIT_USAGE
+
+
+class DataError(GridgenError, ValueError):
+    """Input data (a shard, a run folder, a metrics file) cannot be used; the message names the file."""
 
 
 class ReaderError(GridgenError):
@@ -24,3 +49,52 @@ class FrameError(ReaderError):
 
 class ShardError(GridgenError):
     """A shard is missing, incomplete or violates the format."""
+
+
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (a KeyError's without its quotes), else its type's name."""
+    text = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
+    lines = str(text).strip().splitlines()
+    return lines[0] if lines else type(exc).__name__
+
+
+def exit_code(exc: BaseException) -> int:
+    """The exit status a command line uses for ``exc``: the family's own code, 1 for a file system error
+    or anything unforeseen."""
+    return exc.exit_code if isinstance(exc, GridgenError) else EXIT_DATA
+
+
+def type_and_line(exc: BaseException) -> str:
+    """``Type: first line`` of an exception (just ``Type`` when it has no message)."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+@contextmanager
+def one_line_errors(unforeseen: Callable[[BaseException], str] | None = None) -> Iterator[None]:
+    """The one place a command line turns failures into one line on stderr and an exit status.
+
+    A ``GridgenError`` exits with its kind's code (usage 2, data 1); a file system error or anything
+    unforeseen exits with 1, described by ``unforeseen(exc)`` when given (e.g. "SHARD: cannot read: ..."),
+    else by the error's first line (a file system error) or ``unexpected Type: first line``. Never a
+    traceback.
+    """
+    import typer
+
+    try:
+        yield
+    except typer.Exit:
+        raise
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
+        raise typer.Exit(130) from None
+    except GridgenError as exc:
+        typer.secho(f"error: {first_line(exc)}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(exit_code(exc)) from None
+    except Exception as exc:  # noqa: BLE001 - a bug still reaches the user as one line, never a traceback
+        if unforeseen is not None:
+            message = unforeseen(exc)
+        else:
+            message = first_line(exc) if isinstance(exc, OSError) else f"unexpected {type_and_line(exc)}"
+        typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(EXIT_DATA) from None

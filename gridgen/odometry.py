@@ -17,7 +17,7 @@ import numpy as np
 
 from gridgen.errors import FrameError
 from gridgen.frame import Frame
-from gridgen.sources.base import OnError, raise_error
+from gridgen.sources.base import FrameErrorHandler, raise_error
 
 _KEY_OFFSET = 1 << 20  # cell indices in [-2^20, 2^20) pack into one int64
 _KEY_BASE = 1 << 21
@@ -64,7 +64,7 @@ def have_open3d() -> bool:
 
 
 def estimate_poses(
-    frames: Iterable[Frame], settings: IcpSettings | None = None, on_error: OnError = raise_error
+    frames: Iterable[Frame], settings: IcpSettings | None = None, on_error: FrameErrorHandler = raise_error
 ) -> Iterator[Frame]:
     """The same frames with ``sensor_pose`` replaced by ICP odometry (first sweep = world origin).
 
@@ -75,7 +75,7 @@ def estimate_poses(
     return _estimate(frames, settings or IcpSettings(), on_error)
 
 
-def _estimate(frames: Iterable[Frame], settings: IcpSettings, on_error: OnError) -> Iterator[Frame]:
+def _estimate(frames: Iterable[Frame], settings: IcpSettings, on_error: FrameErrorHandler) -> Iterator[Frame]:
     register = _register_open3d if _use_open3d(settings) else register_numpy
     previous: np.ndarray | None = None
     pose = np.eye(4)

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
+from gridgen.dst import pignistic
 from gridgen.errors import GridgenError
-from gridgen.inspect import pignistic_u8
-from gridgen.shards import Shard
+from gridgen.shards import Shard, dequantize_masses
 
 MOVING_COLOUR = (220, 40, 40)
 STATIC_COLOUR = (240, 160, 30)
@@ -18,7 +18,8 @@ EGO_COLOUR = (30, 110, 230)
 
 def frame_image(masses: np.ndarray, boxes: np.ndarray, resolution_m: float, scale: int = 4) -> Image.Image:
     """RGB picture of one frame: free white, occupied black, unknown grey; x forward is up, y left is left."""
-    p = pignistic_u8(masses)
+    m = dequantize_masses(masses)
+    p = pignistic(m[..., 0, :, :], m[..., 1, :, :])
     grey = np.rint((1.0 - p) * 255.0).astype(np.uint8)[::-1, ::-1]
     size = grey.shape[0]
     image = Image.fromarray(grey, mode="L").convert("RGB").resize((size * scale, size * scale), Image.NEAREST)

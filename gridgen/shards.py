@@ -28,8 +28,8 @@ import contextlib
 import datetime as _dt
 import errno
 import hashlib
+import json
 import os
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -567,15 +567,55 @@ def find_shards(root: str | Path) -> list[Path]:
     return sorted(p for p in root.rglob("*.h5") if not p.name.startswith("."))
 
 
-def iter_shards(root: str | Path) -> Iterator[Shard]:
-    """Open every shard under ``root``."""
-    for path in find_shards(root):
-        yield Shard(path)
-
-
 def _plain(value: Any) -> Any:
     if isinstance(value, bytes):
         return value.decode()
     if isinstance(value, np.generic):
         return value.item()
     return value
+
+
+# ------------------------------------------------------------------------------------ the manifest
+
+MANIFEST = "manifest.json"
+"""Beside the shards of an output folder: log name → source, sha256 and frames of each shard."""
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 of a file, read in 1 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def read_manifest(output: Path) -> dict:
+    """The output folder's manifest (log name → source, sha256, frames); empty when absent or unreadable."""
+    path = Path(output) / MANIFEST
+    try:
+        logs = json.loads(path.read_text())["logs"]
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError, IndexError):
+        return {}
+    if not isinstance(logs, dict):
+        return {}
+    return {name: entry for name, entry in logs.items() if isinstance(entry, dict)}
+
+
+def write_manifest(output: Path, logs: dict) -> None:
+    """Write the manifest atomically (temporary file, then rename)."""
+    path = Path(output) / MANIFEST
+    tmp = partial_path(path)
+    text = json.dumps({"format": "gridgen-manifest", "version": 1, "logs": logs}, indent=2, sort_keys=True)
+    try:
+        with open(tmp, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        reason = exc.strerror or str(exc)
+        if exc.errno in NO_SPACE_ERRNOS:
+            reason = f"no space left ({reason})"
+        raise ShardError(f"{path}: cannot update the manifest: {reason}; the old one is kept") from None

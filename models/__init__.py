@@ -13,7 +13,11 @@ The interface every model in the zoo shares
   then return ``(predictions, errors)`` with errors (B, T, n_layers): the mean of E_l at each step,
   for the "t+1" error-mode loss. They need 1 ≤ n_context ≤ T.
 * Models whose parameters depend on the grid size (peepholes, relative-position tables) take
-  ``input_size=(H, W)`` (default (128, 128)).
+  ``input_size=(H, W)`` (default (128, 128)); they are registered ``grid_sized`` and
+  ``models.grid_kwargs(name, kwargs, (H, W))`` fills it in.
+* What the pipelines need to know about a model without building it is its ``models.info(name)``
+  (``ModelInfo``: baseline, uses_poses, grid_sized, error_mode, presets, plot_style). Adding a model is one
+  new file with its ``@register_model(...)`` and an import here; the zoo-wide tests pick it up.
 * Nothing fixes a device or dtype: move the model with ``.to()``; CPU/CUDA, float32 and bf16 autocast.
 """
 
@@ -22,6 +26,6 @@ import models.cdna  # noqa: F401
 import models.convlstm  # noqa: F401
 import models.prednet  # noqa: F401  (registers prednet, prednet_taa, prednet_saa)
 import models.predrnnpp  # noqa: F401
-from models._registry import ModelInfo, build, info, names, register_model, unregister_model
+from models._registry import ModelInfo, build, grid_kwargs, info, names, register_model, unregister_model
 
-__all__ = ["ModelInfo", "build", "info", "names", "register_model", "unregister_model"]
+__all__ = ["ModelInfo", "build", "grid_kwargs", "info", "names", "register_model", "unregister_model"]

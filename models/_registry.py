@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, overload
+from typing import Any
 
 import torch.nn as nn
 
@@ -18,7 +18,11 @@ class ModelInfo:
     ``baseline``: a non-learned predictor (no parameters, nothing to train). ``uses_poses``: its forward
     also takes ``poses`` (B, T, 4, 4), the grid frame of every frame in the log's world frame, and
     ``resolution_m`` — including the poses of the frames it predicts, so its scores use knowledge a
-    predictor would not have.
+    predictor would not have. ``grid_sized``: its parameters depend on the grid size, so its builder takes
+    ``input_size=(H, W)``. ``error_mode``: its forward also takes ``return_errors=True`` and then returns
+    ``(predictions, errors)``, PredNet's per-layer errors for the "t+1" error-mode loss. ``presets``: the
+    build arguments of each training preset. ``plot_style``: (colour, marker) in the reports' figures
+    (None: the reports pick one from a fixed cycle).
     """
 
     name: str
@@ -26,6 +30,9 @@ class ModelInfo:
     baseline: bool = False
     uses_poses: bool = False
     presets: dict[str, dict[str, Any]] = field(default_factory=dict)
+    grid_sized: bool = False
+    error_mode: bool = False
+    plot_style: tuple[str, str | None] | None = None
 
     def preset_kwargs(self, preset: str) -> dict[str, Any]:
         """The build arguments of a training preset (e.g. "quick", "cpu"); {} for the paper's sizes."""
@@ -35,31 +42,26 @@ class ModelInfo:
 _MODELS: dict[str, ModelInfo] = {}
 
 
-@overload
-def register_model(fn: Builder) -> Builder: ...
-
-
-@overload
-def register_model(
-    *, baseline: bool = False, uses_poses: bool = False, presets: dict[str, dict[str, Any]] | None = None
-) -> Callable[[Builder], Builder]: ...
-
-
 def register_model(
     fn: Builder | None = None,
     *,
     baseline: bool = False,
     uses_poses: bool = False,
     presets: dict[str, dict[str, Any]] | None = None,
+    grid_sized: bool = False,
+    error_mode: bool = False,
+    plot_style: tuple[str, str | None] | None = None,
 ) -> Builder | Callable[[Builder], Builder]:
-    """Record ``fn`` under its function name: ``@register_model``, or with facts, e.g.
-    ``@register_model(presets={"quick": {...}})`` (the build arguments a training preset uses)."""
+    """Record ``fn`` under its function name: ``@register_model``, or with the facts of ``ModelInfo``, e.g.
+    ``@register_model(grid_sized=True, presets={"quick": {...}})``, so the pipelines never guess them."""
 
     def record(builder: Builder) -> Builder:
         name = builder.__name__
         if name in _MODELS:
             raise ValueError(f"model {name!r} is already registered")
-        _MODELS[name] = ModelInfo(name, builder, baseline, uses_poses, dict(presets or {}))
+        _MODELS[name] = ModelInfo(
+            name, builder, baseline, uses_poses, dict(presets or {}), grid_sized, error_mode, plot_style
+        )
         return builder
 
     return record(fn) if fn is not None else record
@@ -86,3 +88,10 @@ def info(name: str) -> ModelInfo:
 def build(name: str, **overrides: Any) -> nn.Module:
     """Construct model ``name`` at the paper's configuration, with keyword overrides."""
     return info(name).builder(**overrides)
+
+
+def grid_kwargs(name: str, kwargs: dict[str, Any], grid_size: tuple[int, int]) -> dict[str, Any]:
+    """``kwargs`` with ``input_size`` set to ``grid_size`` for a grid-sized model (unless already given)."""
+    if info(name).grid_sized and "input_size" not in kwargs:
+        return {**kwargs, "input_size": list(grid_size)}
+    return dict(kwargs)

@@ -161,19 +161,19 @@ class OpticalFlow(nn.Module):
         return torch.from_numpy(out).to(frames.device, frames.dtype)
 
 
-@register_model(baseline=True)
+@register_model(baseline=True, plot_style=("black", None))
 def persistence() -> Persistence:
     """Repeat the last context frame (no motion at all)."""
     return Persistence()
 
 
-@register_model(baseline=True, uses_poses=True)
+@register_model(baseline=True, uses_poses=True, plot_style=("0.45", None))
 def ego_persistence() -> EgoPersistence:
     """The last context frame moved by the log's own future ego poses (a static world)."""
     return EgoPersistence()
 
 
-@register_model(baseline=True)
+@register_model(baseline=True, plot_style=("tab:brown", None))
 def flow(**options: Any) -> OpticalFlow:
     """Farnebäck optical flow of the context, extrapolated; keywords are OpenCV's Farnebäck parameters."""
     return OpticalFlow(**options)

@@ -170,7 +170,8 @@ CDNA_SMALL = [8, 8, 16, 16, 32, 16, 8]
     presets={
         "quick": {"lstm_channels": CDNA_SMALL},
         "cpu": {"lstm_channels": CDNA_SMALL, "head": "evidential"},
-    }
+    },
+    plot_style=("grey", None),
 )
 def cdna(**overrides: Any) -> CDNA:
     """CDNA at its default configuration (10 kernels of 5×5, 7,414,277 parameters), with overrides."""

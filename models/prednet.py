@@ -43,6 +43,8 @@ from models._registry import register_model
 from models.attention import SAAConvLSTMCell, TAAConvLSTMCell
 from models.layers import ConvLSTMCell, EvidentialHead, GlobalMotion, check_head, check_motion
 
+DEFAULT_STACKS = (2, 48, 96, 192)
+"""The paper's stack sizes (channels of A_0 … A_3; R_l defaults to the same)."""
 CHANNELS_LAST_MIN_CELLS = 32 * 32  # plain layers at least this large run channels-last (faster on CPU)
 
 CellFactory = Callable[[int, int, int, tuple[int, int]], nn.Module]
@@ -72,7 +74,7 @@ class PredNet(nn.Module):
     def __init__(
         self,
         *,
-        stack_sizes: Sequence[int] = (2, 48, 96, 192),
+        stack_sizes: Sequence[int] = DEFAULT_STACKS,
         r_stack_sizes: Sequence[int] | None = None,
         a_filter_sizes: Sequence[int] = (3, 3, 3),
         ahat_filter_sizes: Sequence[int] = (3, 3, 3, 3),
@@ -246,14 +248,14 @@ PREDNET_PRESETS = {"quick": QUICK_STACKS, "cpu": CPU_STACKS}
 4 heads); ``cpu`` widens R_0 to 16 channels, which feed its evidential head."""
 
 
-@register_model(presets=PREDNET_PRESETS)
+@register_model(presets=PREDNET_PRESETS, grid_sized=True, error_mode=True, plot_style=("orange", "*"))
 def prednet(**options: Any) -> PredNet:
     """PredNet at the paper's configuration; keywords are those of ``PredNet`` (stack and filter sizes,
     ``input_size``, ``pixel_max``). 6,912,766 parameters at the defaults."""
     return PredNet(**options)
 
 
-@register_model(presets=PREDNET_PRESETS)
+@register_model(presets=PREDNET_PRESETS, grid_sized=True, error_mode=True, plot_style=("red", "^"))
 def prednet_taa(
     *,
     attention_layers: Sequence[int] = (3,),
@@ -273,7 +275,7 @@ def prednet_taa(
     or explicit ints; ``recompute_attention`` trades a second attention forward for not keeping the
     logits for backward; other keywords as for ``PredNet``. 7,222,094 parameters at the defaults.
     """
-    r_sizes = options.get("r_stack_sizes") or options.get("stack_sizes") or (2, 48, 96, 192)
+    r_sizes = options.get("r_stack_sizes") or options.get("stack_sizes") or DEFAULT_STACKS
 
     def make(layer: int) -> CellFactory:
         return partial(
@@ -290,7 +292,7 @@ def prednet_taa(
     return PredNet(cells=_cells_at(attention_layers, len(r_sizes), make), **options)
 
 
-@register_model(presets=PREDNET_PRESETS)
+@register_model(presets=PREDNET_PRESETS, grid_sized=True, error_mode=True, plot_style=("#00a800", "x"))
 def prednet_saa(
     *,
     attention_layers: Sequence[int] = (2, 3),
@@ -307,7 +309,7 @@ def prednet_saa(
     as for ``prednet_taa``; other keywords as for ``PredNet``. 6,711,118 parameters at the defaults: the
     reference's 6,705,118 plus 6,000 in the relative tables, which are learned here.
     """
-    r_sizes = options.get("r_stack_sizes") or options.get("stack_sizes") or (2, 48, 96, 192)
+    r_sizes = options.get("r_stack_sizes") or options.get("stack_sizes") or DEFAULT_STACKS
 
     def make(layer: int) -> CellFactory:
         return partial(

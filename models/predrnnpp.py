@@ -188,7 +188,11 @@ class PredRNNPlusPlus(nn.Module):
 
 
 @register_model(
-    presets={"quick": {"hidden": [16, 16, 16, 16]}, "cpu": {"hidden": [16, 16, 16, 16], "head": "evidential"}}
+    presets={
+        "quick": {"hidden": [16, 16, 16, 16]},
+        "cpu": {"hidden": [16, 16, 16, 16], "head": "evidential"},
+    },
+    plot_style=("purple", "+"),
 )
 def predrnnpp(**overrides: Any) -> PredRNNPlusPlus:
     """PredRNN++ at the paper's configuration (4 × 64 causal LSTMs, 5×5, patch 4), with overrides."""

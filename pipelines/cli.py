@@ -3,48 +3,28 @@
 from __future__ import annotations
 
 import sys
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import typer
 
+from gridgen.errors import one_line_errors as _one_line_errors
+
 DEFAULT_BASELINES = ("persistence", "ego_persistence", "flow")  # = pipelines.evaluate's (torch-free import)
+
+EXIT_CODES_HELP = (
+    "Exit status: 0 done; 2 a refused option, flag or configuration value; 1 data that cannot be used "
+    "(a shard, checkpoint, run folder or metrics file) or an unforeseen failure. Errors are one line on "
+    "stderr."
+)
 
 app = typer.Typer(
     name="train-models",
     help="Train environment-prediction models on gridgen shards and report the paper's metrics.",
+    epilog=EXIT_CODES_HELP,
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-
-
-def _message(exc: BaseException) -> str:
-    """The first line of an exception's message (a KeyError's without its quotes)."""
-    text = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
-    lines = str(text).strip().splitlines()
-    return lines[0] if lines else type(exc).__name__
-
-
-@contextmanager
-def _one_line_errors() -> Iterator[None]:
-    """Every failure of a command as one line: deliberate errors exit 2, anything unforeseen exits 1."""
-    from gridgen.errors import GridgenError
-
-    try:
-        yield
-    except typer.Exit:
-        raise
-    except (GridgenError, ValueError, KeyError, OSError) as exc:  # configuration, data and file problems
-        typer.echo(f"error: {_message(exc)}", err=True)
-        raise typer.Exit(2) from None
-    except KeyboardInterrupt:
-        typer.echo("interrupted", err=True)
-        raise typer.Exit(130) from None
-    except Exception as exc:  # noqa: BLE001 - a bug still reaches the user as one line, never a traceback
-        typer.echo(f"error: unexpected {type(exc).__name__}: {_message(exc)}", err=True)
-        raise typer.Exit(1) from None
 
 
 @app.command(rich_help_panel="Training")
@@ -67,12 +47,8 @@ def fit(
     ),
 ) -> None:
     """Train with the paper's two-stage protocol (t+1, then t+5); the best validation weights are kept."""
-    from pipelines.train import (
-        TrainConfigError,
-        config_for_resume,
-        load_train_config,
-        train,
-    )
+    from pipelines.config import TrainConfigError, config_for_resume, load_train_config
+    from pipelines.train import train
 
     options = {"data": data, "model": model, "out": str(out)}
     with _one_line_errors():
@@ -108,7 +84,7 @@ def config(
     overrides: list[str] = typer.Argument(None, help="key=value overrides."),
 ) -> None:
     """Print the resolved training configuration as TOML."""
-    from pipelines.train import load_train_config
+    from pipelines.config import load_train_config
 
     with _one_line_errors():
         typer.echo(load_train_config(config_file, overrides, preset=preset).to_toml(), nl=False)

@@ -19,8 +19,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from gridgen.errors import ShardError
-from gridgen.shards import SHARD_BOX_DTYPE, Shard, dequantize_masses, find_shards
+from gridgen.errors import ShardError, UsageError
+from gridgen.shards import Shard, dequantize_masses, find_shards
 
 SPLITS = ("train", "val", "test", "all")
 KITTI_VAL = ("2011_09_26_drive_0005", "2011_09_26_drive_0014")
@@ -55,7 +55,7 @@ class SplitSpec:
             train = [n for n in names if n not in val and n not in test]
             return {"train": train, "val": val, "test": test}
         if len(self.ratios) != 3 or min(self.ratios) < 0 or not np.isclose(sum(self.ratios), 1.0):
-            raise ValueError(
+            raise UsageError(
                 f"split ratios must be three non-negative numbers summing to 1, got {self.ratios}"
             )
         order = list(np.random.default_rng(self.seed).permutation(len(names)))
@@ -120,13 +120,13 @@ class GridSequences(Dataset):
         pool: int = 1,
     ) -> None:
         if window < 1:
-            raise ValueError(f"window must be >= 1, got {window}")
+            raise UsageError(f"window must be >= 1, got {window}")
         if split not in SPLITS:
-            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+            raise UsageError(f"split must be one of {SPLITS}, got {split!r}")
         self.window = window
         self.stride = stride if stride is not None else (1 if split == "train" else window)
         if self.stride < 1:
-            raise ValueError(f"stride must be >= 1, got {self.stride}")
+            raise UsageError(f"stride must be >= 1, got {self.stride}")
         self.split = split
         self.with_boxes = with_boxes
         self.with_poses = with_poses
@@ -135,7 +135,7 @@ class GridSequences(Dataset):
         self.grid = {k: shards[0].attrs[k] for k in GRID_KEYS} if shards else {}
         self.crop, self.pool = crop, pool
         if pool < 1 or (self.grid and int(self.grid["grid_size"]) % pool):
-            raise ValueError(
+            raise UsageError(
                 f"pool = {pool} must be >= 1 and divide the grid size {self.grid.get('grid_size')}"
             )
         if self.grid and pool > 1:
@@ -144,7 +144,7 @@ class GridSequences(Dataset):
         if crop:
             size = int(self.grid.get("grid_size", crop))
             if crop < 1 or crop > size or (size - crop) % 2:
-                raise ValueError(f"crop = {crop} must be in 1 … {size} with {size} − crop even")
+                raise UsageError(f"crop = {crop} must be in 1 … {size} with {size} − crop even")
             self.grid["grid_size"] = crop
         if split != "all":
             chosen = set((split_spec or SplitSpec()).assign([s.log_name for s in shards])[split])
@@ -260,8 +260,3 @@ def collate_windows(batch: list[dict[str, Any]]) -> dict[str, Any]:
     if "poses" in batch[0]:
         out["poses"] = torch.stack([b["poses"] for b in batch])
     return out
-
-
-def empty_box_table() -> np.ndarray:
-    """A box table with no rows (the shard format's dtype)."""
-    return np.zeros(0, dtype=SHARD_BOX_DTYPE)

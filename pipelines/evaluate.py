@@ -2,7 +2,7 @@
 
 Windows of n_context + horizon frames (default 5 + 25: 2.5 s at 10 Hz, past the 15-frame training
 horizon: the model keeps feeding itself) are taken without overlap from the logs of the requested split
-(the run's own split, see ``pipelines.train.make_split``). On the pignistic probability of the predicted
+(the run's own split, see ``pipelines.config.make_split``). On the pignistic probability of the predicted
 and true frames it computes, per window and per predicted frame, MSE, Image Similarity and the MOBBM
 ratios of the moving vehicles' boxes (``pipelines.metrics``).
 
@@ -23,17 +23,11 @@ import torch
 from torch.utils.data import DataLoader
 
 import models
+from gridgen.errors import DataError, UsageError
 from pipelines import metrics
+from pipelines.checkpoint import load_trained, resolve_device
+from pipelines.config import TrainConfig, apply_settings, load_train_config, make_split, parse_override
 from pipelines.data import GridSequences, collate_windows
-from pipelines.predict import resolve_device
-from pipelines.train import (
-    TrainConfig,
-    apply_settings,
-    load_train_config,
-    load_trained,
-    make_split,
-    parse_override,
-)
 
 DEFAULT_BASELINES = ("persistence", "ego_persistence", "flow")
 """Scored beside every evaluated model on the same windows, unless ``baselines=()``."""
@@ -56,9 +50,9 @@ class Predictor:
         try:
             entry = models.info(name)
         except KeyError as exc:
-            raise ValueError(exc.args[0]) from None
+            raise UsageError(exc.args[0]) from None
         if not entry.baseline:
-            raise ValueError(f"model {name!r} is learned: evaluate it with --checkpoint RUN after `fit`")
+            raise UsageError(f"model {name!r} is learned: evaluate it with --checkpoint RUN after `fit`")
         return cls(name, models.build(name).eval(), True, entry.uses_poses, 0)
 
     @torch.no_grad()
@@ -188,7 +182,7 @@ def load_predictor(
     the overrides, so ``evaluate --model persistence test_logs=[...]`` scores the windows a run would.
     """
     if (checkpoint is None) == (model is None):
-        raise ValueError("give either --checkpoint RUN (a trained model) or --model NAME (a baseline)")
+        raise UsageError("give either --checkpoint RUN (a trained model) or --model NAME (a baseline)")
     if checkpoint is None:
         predictor = Predictor.baseline_named(model)
         config = load_train_config(None, overrides, preset=preset)  # only its window settings matter
@@ -225,10 +219,12 @@ def evaluate(
     """Score a trained model (``checkpoint``) or a baseline (``model``), and ``baselines`` beside it, on
     the same windows of ``data``; write the report folder (default RUN/report)."""
     if horizon < 1 or batch_size < 1 or max_windows < 0:
-        raise ValueError("horizon and batch_size must be >= 1, max_windows >= 0")
+        raise UsageError("horizon and batch_size must be >= 1, max_windows >= 0")
+    if similarity not in metrics.IS_MODES:
+        raise UsageError(f"--similarity {similarity!r}: expected one of {', '.join(metrics.IS_MODES)}")
     main, config, facts = load_predictor(checkpoint, model, overrides, preset)
     if out is None and checkpoint is None:
-        raise ValueError("--out is needed when evaluating a baseline (there is no run folder)")
+        raise UsageError("--out is needed when evaluating a baseline (there is no run folder)")
     extra = [Predictor.baseline_named(b) for b in baselines if b != main.name]
     predictors = [main, *extra]
     dev = resolve_device(device)
@@ -250,7 +246,7 @@ def evaluate(
         pool=config.pool,
     )
     if len(dataset) == 0:
-        raise ValueError(f"{data}: no {split} windows of {window} frames (logs: {everything.log_names})")
+        raise UsageError(f"{data}: no {split} windows of {window} frames (logs: {everything.log_names})")
     indices = list(range(len(dataset) if max_windows == 0 else min(max_windows, len(dataset))))
     loader = DataLoader(
         dataset, batch_size=batch_size, sampler=indices, collate_fn=collate_windows, num_workers=num_workers
@@ -323,7 +319,7 @@ def find_report(path: str | Path) -> Path:
     for candidate in candidates:
         if candidate.exists():
             return candidate
-    raise FileNotFoundError(f"{path}: no metrics.json (run `train-models evaluate` first)")
+    raise DataError(f"{path}: no metrics.json (run `train-models evaluate` first)")
 
 
 def report_rows(folder: Path, metrics_: dict[str, Any], meta: dict[str, Any]) -> list[dict[str, Any]]:

@@ -62,10 +62,11 @@ from typing import Any
 import numba
 import numpy as np
 
+from gridgen.dst import FREE_THRESHOLD, OCCUPIED_THRESHOLD, pignistic_of_masses
 from gridgen.frame import VEHICLE_CATEGORIES
 
-OCCUPIED_THRESHOLD = 0.85
-FREE_THRESHOLD = 0.20
+pignistic = pignistic_of_masses
+"""P of (…, 2, H, W) masses, exact on the uint8 lattice: gridgen's one implementation (``gridgen.dst``)."""
 IS_MODES = ("reference", "paper", "absent_free")
 FRAME_PERIOD_S = 0.1
 _CHUNK = 1024
@@ -85,33 +86,6 @@ def _lanes(cls: int, on: int, off: int) -> np.uint64:
 _SEED_OCC, _SEED_UNK, _SEED_FREE = (_lanes(c, 0, _FAR) for c in range(3))
 _SEL_OCC, _SEL_UNK, _SEL_FREE = (_lanes(c, 32767, 0) for c in range(3))
 _ONE = np.int16(1)
-
-
-LATTICE = 510  # P of uint8 masses is (255 + u_O − u_F) / 510: a multiple of 1/510
-_SNAP = 1e-4  # in units of 1/510: float32 rounding of u/255 moves P by less than 3e-5 of them
-
-
-def pignistic(masses: Any) -> np.ndarray:
-    """P = m_O + ½(1 − m_O − m_F) for (…, 2, H, W) masses (channel 0 = m_O, 1 = m_F), as float64.
-
-    uint8 masses (the shards' storage, value / 255) give P = (255 + u_O − u_F) / 510 exactly. Float
-    masses within float rounding of that lattice (the shards' masses after ``dequantize_masses``, or a
-    prediction that repeats them) snap to the same values, so a ground truth is classified exactly — P =
-    0.2 is unknown, not free — whichever way it was read, and a perfect prediction scores exactly 0.
-    Values farther than 2e-7 from a lattice point are left as they are.
-    """
-    raw = np.asarray(masses)
-    if raw.ndim < 3 or raw.shape[-3] != 2:
-        raise ValueError(f"masses must have shape (..., 2, H, W), got {raw.shape}")
-    if raw.dtype == np.uint8:
-        u = raw.astype(np.int32)
-        return (255 + u[..., 0, :, :] - u[..., 1, :, :]) / float(LATTICE)
-    m = raw.astype(np.float64, copy=False)
-    m_o, m_f = m[..., 0, :, :], m[..., 1, :, :]
-    p = m_o + 0.5 * (1.0 - m_o - m_f)
-    scaled = p * LATTICE
-    nearest = np.rint(scaled)
-    return np.where(np.abs(scaled - nearest) < _SNAP, nearest / LATTICE, p)
 
 
 def _check_shapes(a: np.ndarray, b: np.ndarray) -> None:

@@ -22,17 +22,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from gridgen.errors import UsageError
 from gridgen.shards import Shard, ShardWriter
-from pipelines.train import load_trained
-
-
-def resolve_device(device: str) -> torch.device:
-    """ "auto" → CUDA when present, else the CPU."""
-    if device not in ("auto", "cpu", "cuda"):
-        raise ValueError(f"device must be auto, cpu or cuda, got {device!r}")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device 'cuda' asked for but CUDA is not available")
-    return torch.device("cuda" if device != "cpu" and torch.cuda.is_available() else "cpu")
+from pipelines.checkpoint import load_trained, resolve_device
 
 
 def window_starts(n_frames: int, n_context: int, stride: int) -> np.ndarray:
@@ -63,6 +55,9 @@ def predict_shard(
     batch_size: int = 4,
 ) -> Path:
     """Write ``out``: the predictions of the model in ``checkpoint`` for shard ``input`` (layout above)."""
+    blocked = next((p for p in Path(out).parents if p.is_file()), None)
+    if blocked is not None:
+        raise UsageError(f"--out {out}: {blocked} is a file, not a folder")
     model, info = load_trained(checkpoint)
     dev = resolve_device(device)
     model.to(dev)
@@ -71,11 +66,11 @@ def predict_shard(
     horizon = horizon or int(trained.get("window", 20)) - n_context
     stride = stride or horizon
     if min(n_context, horizon, stride, batch_size) < 1:
-        raise ValueError("n_context, horizon, stride and batch_size must be >= 1")
+        raise UsageError("n_context, horizon, stride and batch_size must be >= 1")
     source = Shard(input)
     n = len(source)
     if n < n_context:
-        raise ValueError(f"{input}: {n} frames, fewer than n_context = {n_context}")
+        raise UsageError(f"{input}: {n} frames, fewer than n_context = {n_context}")
     starts = window_starts(n, n_context, stride)
     targets = (starts[:, None] + n_context + np.arange(horizon)[None, :]).reshape(-1)
     times, poses = _times_and_poses(source, targets)

@@ -23,23 +23,20 @@ from typing import Any
 
 import numpy as np
 
+from gridgen.errors import DataError
 from pipelines.metrics import FRAME_PERIOD_S, pignistic
 
-METRIC_LABELS = {"mse": "MSE", "is": "IS", "mobbm": "MOBBM"}
 CSV_FIELDS = ("model", "metric", "horizon_s", "mean", "ci95", "n")
 
-# The paper's figure style for its models (colour, marker); other models cycle through _CYCLE.
-_PAPER_STYLE = {
-    "taa": ("red", "^"),
-    "saa": ("#00a800", "x"),
-    "prednet": ("orange", "*"),
-    "cdna": ("grey", None),
-    "predrnn": ("purple", "+"),
-}
-_BASELINE_STYLE = {
-    "persistence": ("black", None),
-    "ego_persistence": ("0.45", None),
-    "flow": ("tab:brown", None),
+# Plot styles are the registry's (``models.info(name).plot_style``). A free-form label (the paper's
+# "TAAConvLSTM", "predrnn++") takes the style of the model its words name, attention variants first
+# ("prednet_taa" is a TAA model); anything else cycles through _CYCLE.
+_LABEL_WORDS = {
+    "taa": "prednet_taa",
+    "saa": "prednet_saa",
+    "prednet": "prednet",
+    "cdna": "cdna",
+    "predrnn": "predrnnpp",
 }
 _CYCLE = [("tab:blue", "o"), ("tab:brown", "s"), ("tab:pink", "D"), ("tab:olive", "v"), ("tab:cyan", "P")]
 
@@ -109,18 +106,20 @@ def read_metrics(path: str | Path) -> tuple[dict, dict]:
         document = json.loads(path.read_text())
         return _none_to_nan(document["metrics"]), document.get("meta", {})
     except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
-        raise ValueError(f"{path}: not a metrics.json written by train-models evaluate ({exc})") from None
+        raise DataError(f"{path}: not a metrics.json written by train-models evaluate ({exc})") from None
 
 
 def model_style(name: str, index: int) -> tuple[str, str | None]:
-    """(colour, marker) for a model: the paper's for its models, a fixed cycle otherwise."""
-    if name.split(" (")[0] in _BASELINE_STYLE:
-        return _BASELINE_STYLE[name.split(" (")[0]]
-    key = name.lower().replace("-", "").replace("_", "")
-    for part, style in _PAPER_STYLE.items():  # attention variants first: "prednet_taa" is a TAA model
-        if part in key:
-            return style
-    return _CYCLE[index % len(_CYCLE)]
+    """(colour, marker) for a model: its registered style (the paper's for its models), a fixed cycle
+    otherwise."""
+    import models  # here, not at the top: reading and tabulating metrics needs no torch
+
+    base = name.split(" (")[0]
+    if base not in models.names():
+        key = name.lower().replace("-", "").replace("_", "")
+        base = next((model for word, model in _LABEL_WORDS.items() if word in key), base)
+    style = models.info(base).plot_style if base in models.names() else None
+    return style if style is not None else _CYCLE[index % len(_CYCLE)]
 
 
 def plot_horizon(

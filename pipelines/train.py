@@ -1,4 +1,6 @@
-"""The paper's two-stage training protocol in one file; every switch is a field of ``TrainConfig``.
+"""The paper's two-stage training protocol: the loop and its losses, read top to bottom; every switch is a
+field of ``pipelines.config.TrainConfig`` (schema, presets, TOML, overrides), and checkpoints are saved and
+loaded by ``pipelines.checkpoint``.
 
 Stage "t+1" (teacher forced). PredNet variants (models whose forward takes ``return_errors``) minimise
 the error-mode loss Σ_t w_t · Σ_l λ_l · mean(E_l,t) with λ = ``layer_weights`` = [1, 0, 0, 0],
@@ -53,8 +55,6 @@ from __future__ import annotations
 
 import csv
 import functools
-import inspect
-import json
 import math
 import os
 import random
@@ -62,7 +62,7 @@ import shutil
 import sys
 import time
 from contextlib import nullcontext
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -72,272 +72,14 @@ import torch.nn as nn
 from torch.utils.data import DataLoader
 
 import models
-from gridgen.config import toml_value
 from gridgen.errors import GridgenError
-from pipelines.data import KITTI_TEST, KITTI_VAL, GridSequences, SplitSpec, _matches, collate_windows
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
-STAGES = ("t+1", "t+5")
-SPLIT_MODES = ("auto", "kitti", "lists", "ratios")
-DEVICES = ("auto", "cpu", "cuda")
-PRECISIONS = ("auto", "fp32", "bf16")
-
-
-class TrainConfigError(GridgenError, ValueError):
-    """A training configuration value is invalid or unknown; the message names the key."""
+from pipelines.checkpoint import read_checkpoint, save_atomic, save_weights, unwrap
+from pipelines.config import STAGES, TrainConfig, TrainConfigError, make_split
+from pipelines.data import GridSequences, collate_windows
 
 
 class TrainingDiverged(GridgenError, RuntimeError):
     """The loss became NaN or infinite; the message names the step and the last good checkpoint."""
-
-
-@dataclass
-class TrainConfig:
-    """Every switch of a training run, with the reference scripts' values as defaults."""
-
-    # data
-    data: str = ""  # folder (or file) of shards
-    out: str = ""  # run folder
-    window: int = 20  # frames per training window: n_context + targets
-    n_context: int = 5  # frames given before the model extrapolates (0.5 s at 10 Hz)
-    split: str = "auto"  # auto (lists if given, else kitti if its drives are present, else ratios) | ...
-    val_logs: list[str] = field(default_factory=list)  # split = "lists"
-    test_logs: list[str] = field(default_factory=list)
-    split_ratios: list[float] = field(default_factory=lambda: [0.9, 0.02, 0.08])  # train, val, test
-    split_seed: int = 123
-    num_workers: int = 2  # DataLoader workers (0 = load in the training process)
-    val_windows: int = 0  # validate on the first N validation windows (0 = all)
-    pool: int = 1  # coarsen grids by this factor first (m_O max, m_F min per block; pipelines.data.coarsen)
-    crop: int = 0  # train and evaluate on the central crop × crop cells of each grid (0 = the whole grid)
-    # model
-    model: str = "prednet"
-    model_kwargs: dict[str, Any] = field(default_factory=dict)  # passed to models.build
-    # protocol
-    stages: list[str] = field(default_factory=lambda: list(STAGES))
-    epochs: int = 100  # per stage; reference scripts 100, paper text 200 (--preset paper)
-    iterations: int = 500  # optimiser steps per epoch
-    batch_size: int = 1
-    seed: int = 123
-    layer_weights: list[float] = field(default_factory=lambda: [1.0, 0.0, 0.0, 0.0])  # λ_l, t+1 error loss
-    t1_lr: float = 5e-4
-    t1_warmup: float = 2e-4  # lr factor grows by this per step ...
-    t1_decay: float = 5e-5  # ... until exp(-t1_decay · step) is smaller
-    t5_lr: float = 1e-4
-    t5_lr_late: float = 1e-5
-    t5_drop_at: float = 0.75  # fraction of the stage's epochs after which t5_lr_late applies
-    adam_betas: list[float] = field(default_factory=lambda: [0.9, 0.98])
-    adam_eps: float = 1e-9
-    occupied_weight: float = 1.0  # L1 weight of cells whose target m_O > 0.5 (rare: ~4 % of cells)
-    # system
-    device: str = "auto"  # auto | cpu | cuda
-    precision: str = "auto"  # auto (bf16 on CUDA, fp32 on CPU) | fp32 | bf16
-    compile: bool = False  # torch.compile the model
-    log_every: int = 10  # steps between log.csv rows
-    tensorboard: bool = False  # also write TensorBoard events (needs the tensorboard package)
-    progress: bool = True  # tqdm progress bar
-
-    def validate(self) -> TrainConfig:
-        """Check every value; raise TrainConfigError naming the first bad key."""
-        _need(self.window >= 2, "window", "must be >= 2")
-        _need(1 <= self.n_context < self.window, "n_context", "must be in [1, window)")
-        _need(self.split in SPLIT_MODES, "split", f"must be one of {SPLIT_MODES}")
-        _need(
-            len(self.split_ratios) == 3 and min(self.split_ratios) >= 0,
-            "split_ratios",
-            "must be 3 numbers >= 0",
-        )
-        _need(math.isclose(sum(self.split_ratios), 1.0), "split_ratios", "must sum to 1")
-        _need(self.num_workers >= 0, "num_workers", "must be >= 0")
-        _need(self.val_windows >= 0, "val_windows", "must be >= 0")
-        _need(self.crop >= 0, "crop", "must be >= 0")
-        _need(0 <= self.seed < 2**32, "seed", "must be in [0, 2**32)")
-        _need(0 <= self.split_seed < 2**32, "split_seed", "must be in [0, 2**32)")
-        _need(self.pool >= 1, "pool", "must be >= 1")
-        _need(self.occupied_weight > 0, "occupied_weight", "must be > 0")
-        _need(self.model in models.names(), "model", f"must be one of {', '.join(models.names())}")
-        _need(
-            not models.info(self.model).baseline,
-            "model",
-            f"{self.model!r} is a baseline with nothing to train: score it with "
-            f"`train-models evaluate --model {self.model} --data DIR --out REPORT`",
-        )
-        _need(
-            len(self.stages) >= 1
-            and all(s in STAGES for s in self.stages)
-            and len(set(self.stages)) == len(self.stages),
-            "stages",
-            f"must be distinct entries of {STAGES}",
-        )
-        _need(self.stages == sorted(self.stages, key=STAGES.index), "stages", "must be in the order t+1, t+5")
-        for key in ("epochs", "iterations", "batch_size", "log_every"):
-            _need(getattr(self, key) >= 1, key, "must be >= 1")
-        _need(len(self.layer_weights) >= 1 and min(self.layer_weights) >= 0, "layer_weights", "must be >= 0")
-        for key in ("t1_lr", "t1_warmup", "t5_lr", "t5_lr_late", "adam_eps"):
-            _need(getattr(self, key) > 0, key, "must be > 0")
-        _need(self.t1_decay >= 0, "t1_decay", "must be >= 0")
-        _need(0.0 <= self.t5_drop_at <= 1.0, "t5_drop_at", "must be in [0, 1]")
-        _need(
-            len(self.adam_betas) == 2 and all(0 <= b < 1 for b in self.adam_betas),
-            "adam_betas",
-            "must be 2 in [0, 1)",
-        )
-        _need(self.device in DEVICES, "device", f"must be one of {DEVICES}")
-        _need(self.precision in PRECISIONS, "precision", f"must be one of {PRECISIONS}")
-        return self
-
-    def to_toml(self) -> str:
-        """The configuration as TOML that :func:`load_train_config` reads back."""
-        lines, tables = [], []
-        for key, value in asdict(self).items():
-            if isinstance(value, dict):
-                tables.append(f"[{key}]")
-                tables.extend(f"{k} = {toml_value(v)}" for k, v in value.items())
-            else:
-                lines.append(f"{key} = {toml_value(value)}")
-        return "\n".join(lines + [""] + tables) + "\n"
-
-
-PRESETS: dict[str, dict[str, Any]] = {
-    "reference": {},
-    "paper": {"epochs": 200},
-    "quick": {
-        "epochs": 2,
-        "iterations": 25,
-        "t1_lr": 2e-3,
-        "t1_warmup": 0.05,
-        "t1_decay": 2e-3,
-        "t5_lr": 5e-4,
-        "t5_lr_late": 1e-4,
-        "val_windows": 4,
-        "log_every": 5,
-        "num_workers": 0,
-    },
-    "cpu": {
-        "pool": 2,
-        "epochs": 3,
-        "iterations": 200,
-        "t1_lr": 2e-3,
-        "t1_warmup": 0.01,
-        "t1_decay": 5e-4,
-        "t5_lr": 5e-4,
-        "t5_lr_late": 1e-4,
-        "t5_drop_at": 0.67,
-        "occupied_weight": 2.0,
-        "val_windows": 8,
-        "log_every": 10,
-        "num_workers": 0,
-    },
-}
-"""Named starting points applied before the file and the overrides; "quick" and "cpu" also size the model
-(``models.info(name).presets``)."""
-
-
-def _need(condition: bool, key: str, message: str) -> None:
-    if not condition:
-        raise TrainConfigError(f"{key} {message}")
-
-
-def parse_override(text: str) -> tuple[str, Any]:
-    """``key=value`` → (key, value); the value is read as a TOML literal, else kept as a string."""
-    key, sep, raw = text.partition("=")
-    if not sep or not key.strip():
-        raise TrainConfigError(f"override {text!r}: expected key=value")
-    try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw.strip()
-    return key.strip(), value
-
-
-def _coerce(key: str, value: Any, default: Any) -> Any:
-    """Check ``value`` against the type of the field's default, converting ints to floats where due."""
-    if isinstance(default, bool):
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.lower() in ("true", "false"):
-            return value.lower() == "true"
-        raise TrainConfigError(f"{key} must be true or false, got {value!r}")
-    if isinstance(default, int):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise TrainConfigError(f"{key} must be an integer, got {value!r}")
-        return value
-    if isinstance(default, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise TrainConfigError(f"{key} must be a number, got {value!r}")
-        return float(value)
-    if isinstance(default, str):
-        if not isinstance(value, (str, int, float)) or isinstance(value, bool):
-            raise TrainConfigError(f"{key} must be a string, got {value!r}")
-        return str(value)
-    if isinstance(default, list):
-        if isinstance(value, str):
-            value = [v for v in value.split(",") if v]
-        if not isinstance(value, list):
-            raise TrainConfigError(f"{key} must be a list, got {value!r}")
-        if default and isinstance(default[0], float):
-            return [_coerce(f"{key}[{i}]", v, 0.0) for i, v in enumerate(value)]
-        if default and isinstance(default[0], str) or key in ("val_logs", "test_logs"):
-            return [_coerce(f"{key}[{i}]", v, "") for i, v in enumerate(value)]
-        return value
-    if isinstance(default, dict):
-        if not isinstance(value, dict):
-            raise TrainConfigError(f"{key} must be a table, got {value!r}")
-        return dict(value)
-    return value
-
-
-def apply_settings(config: TrainConfig, settings: dict[str, Any], origin: str) -> TrainConfig:
-    """A copy with ``settings`` applied; ``model_kwargs.NAME`` keys set one build argument."""
-    defaults = {f.name: getattr(TrainConfig(), f.name) for f in fields(TrainConfig)}
-    updates: dict[str, Any] = {}
-    kwargs = dict(config.model_kwargs)
-    if "model_kwargs" in settings:
-        kwargs = _coerce(f"{origin}: model_kwargs", settings["model_kwargs"], {})
-    for key, value in settings.items():
-        if key == "model_kwargs":
-            continue
-        if key.startswith("model_kwargs."):
-            kwargs[key.removeprefix("model_kwargs.")] = value
-            continue
-        if key not in defaults:
-            raise TrainConfigError(f"{origin}: unknown key {key!r} (known: {', '.join(defaults)})")
-        updates[key] = _coerce(f"{origin}: {key}", value, defaults[key])
-    return replace(config, **updates, model_kwargs=kwargs)
-
-
-def load_train_config(
-    path: str | Path | None = None,
-    overrides: list[str] | dict[str, Any] | None = None,
-    *,
-    preset: str = "reference",
-    base: dict[str, Any] | None = None,
-) -> TrainConfig:
-    """Preset, then the TOML file, then ``base`` (CLI options), then ``key=value`` overrides; validated."""
-    if preset not in PRESETS:
-        raise TrainConfigError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
-    config = apply_settings(TrainConfig(), PRESETS[preset], f"preset {preset}")
-    if path is not None:
-        path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text())
-        except FileNotFoundError as exc:
-            raise TrainConfigError(f"{path}: no such configuration file") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise TrainConfigError(f"{path}: not valid TOML: {exc}") from exc
-        config = apply_settings(config, data, str(path))
-    if base:
-        config = apply_settings(config, base, "option")
-    if overrides:
-        pairs = dict(parse_override(o) for o in overrides) if isinstance(overrides, list) else dict(overrides)
-        config = apply_settings(config, pairs, "override")
-    sized = models.info(config.model).preset_kwargs(preset) if config.model in models.names() else {}
-    if sized:  # the preset's model sizes (registered with each model); explicit model_kwargs win
-        config = replace(config, model_kwargs={**sized, **config.model_kwargs})
-    return config.validate()
 
 
 # ----------------------------------------------------------------------------------------------- runtime
@@ -407,46 +149,19 @@ def set_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-# ------------------------------------------------------------------------------------------------ pieces
-
-
-def make_split(config: TrainConfig, log_names: list[str]) -> SplitSpec:
-    """The split the configuration asks for.
-
-    "auto": the explicit ``val_logs``/``test_logs`` when given, else the paper's KITTI split when its
-    drives are present, else seeded ratios.
-    """
-    if config.split == "lists" or (config.split == "auto" and (config.val_logs or config.test_logs)):
-        return SplitSpec(val_logs=tuple(config.val_logs), test_logs=tuple(config.test_logs))
-    kitti_present = any(_matches(n, KITTI_VAL + KITTI_TEST) for n in log_names)
-    if config.split == "kitti" or (config.split == "auto" and kitti_present):
-        return SplitSpec.kitti()
-    return SplitSpec(ratios=tuple(config.split_ratios), seed=config.split_seed)
-
-
 def build_model(name: str, kwargs: dict[str, Any], grid_size: int) -> tuple[nn.Module, dict[str, Any]]:
-    """``models.build`` with the grid size filled in for models that fix their input size; a bad build
-    argument is a TrainConfigError naming model_kwargs."""
+    """``models.build`` with the grid size filled in for grid-sized models (the registry says which), and
+    the build arguments used; a bad build argument is a TrainConfigError naming model_kwargs."""
+    sized = models.grid_kwargs(name, kwargs, (grid_size, grid_size))
     try:
-        return _build_model(name, kwargs, grid_size)
+        return models.build(name, **sized), sized
     except (TypeError, ValueError) as exc:
         raise TrainConfigError(f"model_kwargs {kwargs} for {name}: {exc}") from None
 
 
-def _build_model(name: str, kwargs: dict[str, Any], grid_size: int) -> tuple[nn.Module, dict[str, Any]]:
-    kwargs = dict(kwargs)
-    if "input_size" not in kwargs:
-        try:  # models whose parameters depend on the grid size take it; build once, at the right size
-            model = models.build(name, **kwargs, input_size=[grid_size, grid_size])
-        except TypeError:
-            return models.build(name, **kwargs), kwargs
-        return model, {**kwargs, "input_size": [grid_size, grid_size]}
-    return models.build(name, **kwargs), kwargs
-
-
-def has_error_mode(model: nn.Module) -> bool:
-    """True for models whose forward returns PredNet's per-layer errors on request."""
-    return "return_errors" in inspect.signature(model.forward).parameters
+def has_error_mode(name: str) -> bool:
+    """True for models whose forward returns PredNet's per-layer errors on request (their registry entry)."""
+    return models.info(name).error_mode
 
 
 def t1_lr_factor(config: TrainConfig, step: int) -> float:
@@ -513,27 +228,6 @@ def epoch_order(seed: int, stage_index: int, epoch: int, n_windows: int, n_sampl
     rng = np.random.default_rng([seed, stage_index, epoch])
     reps = -(-n_samples // n_windows)
     return np.concatenate([rng.permutation(n_windows) for _ in range(reps)])[:n_samples]
-
-
-def save_atomic(obj: Any, path: Path) -> None:
-    """torch.save to a temporary name, fsync, then rename: a crash never leaves a torn checkpoint."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as fh:
-        torch.save(obj, fh)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-def unwrap(model: nn.Module) -> nn.Module:
-    """The plain module under DDP and torch.compile wrappers."""
-    while True:
-        if isinstance(model, nn.parallel.DistributedDataParallel):
-            model = model.module
-        elif hasattr(model, "_orig_mod"):
-            model = model._orig_mod
-        else:
-            return model
 
 
 class RunLog:
@@ -607,7 +301,7 @@ class Trainer:
         self.rt = setup_runtime(config)
         last = self.ckpt_dir / "last.pt"
         if resume and not last.exists():
-            raise FileNotFoundError(f"{last}: nothing to resume (no checkpoint yet)")
+            raise TrainConfigError(f"{last}: nothing to resume (no checkpoint yet)")
         self.state = read_checkpoint(last) if resume else None
         if self.state is not None and self.state.get("model_name") != config.model:
             raise TrainConfigError(
@@ -622,7 +316,7 @@ class Trainer:
         if self.rt.main:  # only once data and model are known to work: a failed start leaves no run behind
             self.ckpt_dir.mkdir(parents=True, exist_ok=True)
             (self.run / "config.toml").write_text(config.to_toml())
-        self.error_mode = has_error_mode(self.model)
+        self.error_mode = has_error_mode(config.model)
         self.model.to(self.rt.device)
         self.net: nn.Module = self.model
         if config.compile:
@@ -857,91 +551,6 @@ class Trainer:
             torch.distributed.barrier()
 
 
-def save_weights(weights: dict[str, torch.Tensor], name: str, kwargs: dict[str, Any], path: Path) -> None:
-    """Weights as safetensors (name and build arguments in its metadata), plus ``model.json`` beside it."""
-    from safetensors.torch import save_file
-
-    meta = {"model_name": name, "model_kwargs": json.dumps(kwargs)}
-    tmp = path.with_name(f".{path.name}.tmp")
-    save_file({k: v.contiguous() for k, v in weights.items()}, str(tmp), metadata=meta)
-    os.replace(tmp, path)
-    (path.parent / "model.json").write_text(
-        json.dumps({"model_name": name, "model_kwargs": kwargs}, indent=2) + "\n"
-    )
-
-
-def load_trained(
-    path: str | Path, map_location: str | torch.device = "cpu"
-) -> tuple[nn.Module, dict[str, Any]]:
-    """A trained model from a run folder, a ``.pt`` checkpoint or a ``.safetensors`` file; (model, info)."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / "best.pt" if (path / "best.pt").exists() else path / "model.safetensors"
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no checkpoint")
-    if not path.is_file():
-        raise CheckpointError(f"{path}: not a checkpoint file")
-    if path.suffix == ".safetensors":
-        info, weights = _read_safetensors(path, map_location)
-    else:
-        info = read_checkpoint(path, map_location)
-        weights = info.get("model")
-    name, kwargs = info.get("model_name"), info.get("model_kwargs", {})
-    if not isinstance(name, str) or not isinstance(kwargs, dict) or not isinstance(weights, dict):
-        raise CheckpointError(f"{path}: not a train-models checkpoint (no model name, arguments and weights)")
-    if name not in models.names():
-        raise CheckpointError(
-            f"{path}: model {name!r} is not registered here (known: {', '.join(models.names())})"
-        )
-    try:
-        model = models.build(name, **kwargs)
-        model.load_state_dict(weights)
-    except (TypeError, ValueError, RuntimeError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"{path}: its weights do not fit model {name!r} ({first})") from None
-    model.eval()
-    info = {k: v for k, v in info.items() if k not in ("model", "optimizer", "rng")}
-    info["path"] = str(path)
-    info["n_params"] = sum(p.numel() for p in model.parameters())
-    return model, info
-
-
-class CheckpointError(GridgenError, ValueError):
-    """A checkpoint file is unreadable, foreign or does not fit its model; the message names the file."""
-
-
-def read_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """torch.load of a checkpoint, with a one-line error for a truncated, garbage or foreign file."""
-    try:
-        state = torch.load(path, map_location=map_location, weights_only=False)
-    except Exception as exc:  # noqa: BLE001 - unpickling garbage raises anything
-        raise CheckpointError(
-            f"{path}: unreadable checkpoint (truncated or not a torch file: {exc})"
-        ) from None
-    if not isinstance(state, dict):
-        raise CheckpointError(f"{path}: not a train-models checkpoint (holds a {type(state).__name__})")
-    return state
-
-
-def _read_safetensors(path: Path, map_location: str | torch.device) -> tuple[dict[str, Any], dict]:
-    from safetensors import safe_open
-    from safetensors.torch import load_file
-
-    try:
-        with safe_open(str(path), "pt") as fh:
-            meta = fh.metadata() or {}
-        weights = load_file(str(path), device=str(map_location))
-    except Exception as exc:  # noqa: BLE001 - safetensors raises its own error types for damaged files
-        raise CheckpointError(f"{path}: unreadable safetensors file ({exc})") from None
-    if "model_name" not in meta:
-        raise CheckpointError(f"{path}: no model_name in the safetensors metadata")
-    try:
-        kwargs = json.loads(meta.get("model_kwargs", "{}"))
-    except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{path}: model_kwargs in its metadata is not JSON ({exc})") from None
-    return {"model_name": meta["model_name"], "model_kwargs": kwargs}, weights
-
-
 RUN_FILES = ("config.toml", "log.csv", "val.csv", "best.pt", "model.safetensors", "model.json")
 """What a run folder holds besides ``checkpoints/`` (and ``tensorboard/``)."""
 
@@ -990,21 +599,3 @@ def train(config: TrainConfig, *, resume: bool = False, overwrite: bool = False)
     finally:
         if trainer.rt.distributed and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
-
-
-def config_for_resume(run: str | Path, overrides: list[str] | None = None, **options: Any) -> TrainConfig:
-    """The saved configuration of ``run`` (which may have moved); options and overrides must agree with it."""
-    saved_path = Path(run) / "config.toml"
-    if not saved_path.exists():
-        raise FileNotFoundError(f"{saved_path}: not a run folder (no config.toml)")
-    saved = replace(load_train_config(saved_path), out=str(run))
-    given = {k: v for k, v in options.items() if v is not None and k != "out"}
-    asked = apply_settings(saved, given, "option")
-    if overrides:
-        asked = apply_settings(asked, dict(parse_override(o) for o in overrides), "override")
-    differ = [f.name for f in fields(TrainConfig) if getattr(asked, f.name) != getattr(saved, f.name)]
-    if differ:
-        raise TrainConfigError(
-            f"--resume: {', '.join(differ)} differ from {saved_path}; resume with the saved values"
-        )
-    return saved

@@ -160,13 +160,14 @@ def _oracle_test_model() -> nn.Module:
 
 
 TEST_BUILDERS = (_tiny_test_model, _tiny_test_baseline, _oracle_test_model)
+TEST_FACTS = {"_tiny_test_model": {"error_mode": True}}  # what the registry knows about each
 
 
 def register_test_models() -> None:
     """Add the test models to the registry (idempotent)."""
     for builder in TEST_BUILDERS:
         if builder.__name__ not in models.names():
-            models.register_model(builder)
+            models.register_model(**TEST_FACTS.get(builder.__name__, {}))(builder)
 
 
 def unregister_test_models() -> None:

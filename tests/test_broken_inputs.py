@@ -478,12 +478,12 @@ def overlapping_inputs(root: Path, logs: Path) -> Case:
 
 
 def missing_input(root: Path, logs: Path) -> Case:
-    return Case(convert_args(root / "nowhere", root / "out"), 2, ["nowhere", "no such file"])
+    return Case(convert_args(root / "nowhere", root / "out"), 1, ["nowhere", "no such file"])
 
 
 def wrong_format(root: Path, logs: Path) -> Case:
     return Case(
-        convert_args(one_drive(logs), root / "out", "--format", "rosbag1"), 2, ["drive_0001", "no log"]
+        convert_args(one_drive(logs), root / "out", "--format", "rosbag1"), 1, ["drive_0001", "no log"]
     )
 
 
@@ -699,7 +699,7 @@ CASES: dict[str, Callable[[Path, Path], Case]] = {
     "inspect-animate-bad-suffix": inspect_case(
         same, ["--animate", lambda r: r / "a.txt"], 1, ["a.txt", ".gif or .mp4"]
     ),  # fmt: skip
-    "inspect-missing": inspect_case(lambda s: s.with_name("gone.h5"), [], 2, ["gone.h5", "no such file"]),
+    "inspect-missing": inspect_case(lambda s: s.with_name("gone.h5"), [], 1, ["gone.h5", "no such file"]),
     "verify-legacy-v1": inspect_case(legacy_v1, ["--verify", "--json"], 0, ['"ok": true']),
 }
 

@@ -1,7 +1,8 @@
 """The train-models half of the broken-input corpus: every command against the inputs and faults users hit.
 
-Each case runs the real CLI and asserts the exit code, one line naming the file or option and the problem,
-no traceback, and no ``.partial`` file left anywhere it could be.
+Each case runs the real CLI and asserts the exit code of its kind (2: a refused option, flag or configuration
+value; 1: data that cannot be used), one line naming the file or option and the problem, no traceback, and
+no ``.partial`` file left anywhere it could be.
 """
 
 from __future__ import annotations
@@ -15,8 +16,8 @@ import torch
 from pipelines_fixtures import TINY, one_torch_thread, registered_test_models, write_dataset, write_shard  # noqa: F401  (autouse fixtures)
 from typer.testing import CliRunner
 
+from pipelines.checkpoint import save_weights
 from pipelines.cli import app
-from pipelines.train import save_weights
 
 runner = CliRunner()
 TINY_CONFIG = "epochs = 1\niterations = 2\nnum_workers = 0\nprogress = false\nlog_every = 1\n"
@@ -89,10 +90,10 @@ PREDICT = ["predict", "--input", "{shards}/2011_09_26_drive_0001_sync.h5", "--ou
 
 CASES = {
     # fit: data
-    "fit missing data": (FIT + ["--data", "{root}/nowhere", "--out", "{out}"], 2, "nowhere: no such file"),
-    "fit empty folder": (FIT + ["--data", "{bad}/empty", "--out", "{out}"], 2, "empty: no shards (*.h5)"),
-    "fit non-HDF5 shard": (FIT + ["--data", "{bad}/garbage.h5", "--out", "{out}"], 2, "garbage.h5"),
-    "fit mixed grid sizes": (FIT + ["--data", "{bad}/mixed", "--out", "{out}"], 2, "grid_size"),
+    "fit missing data": (FIT + ["--data", "{root}/nowhere", "--out", "{out}"], 1, "nowhere: no such file"),
+    "fit empty folder": (FIT + ["--data", "{bad}/empty", "--out", "{out}"], 1, "empty: no shards (*.h5)"),
+    "fit non-HDF5 shard": (FIT + ["--data", "{bad}/garbage.h5", "--out", "{out}"], 1, "garbage.h5"),
+    "fit mixed grid sizes": (FIT + ["--data", "{bad}/mixed", "--out", "{out}"], 1, "grid_size"),
     "fit too long window": (
         FIT + ["--data", "{shards}", "--out", "{out}", "window=31"],
         2,
@@ -151,82 +152,82 @@ CASES = {
     "fit over a run": (FIT + ["--data", "{shards}", "--out", "{run}"], 2, "holds a run"),
     "fit resume truncated last.pt": (
         ["fit", "--out", "{root}/truncated_last", "--resume"],
-        2,
+        1,
         "unreadable checkpoint",
     ),
     "fit resume garbage last.pt": (
         ["fit", "--out", "{root}/garbage_last", "--resume"],
-        2,
+        1,
         "last.pt: unreadable",
     ),
     "fit resume nothing": (["fit", "--out", "{root}/nothing", "--resume"], 2, "config.toml"),
     "fit resume changed": (["fit", "--out", "{run}", "--resume", "seed=5"], 2, "seed differ"),
     "fit nan in validation": (
         FIT + ["--data", "{shards}", "--out", "{out}", "model_kwargs.nan_in_eval=true"],
-        2,
+        1,
         "validation loss is nan after epoch 1 of stage t+1",
     ),
     # evaluate: checkpoints
     "evaluate garbage .pt": (
         EVALUATE + ["--checkpoint", "{bad}/garbage.pt"],
-        2,
+        1,
         "garbage.pt: unreadable checkpoint",
     ),
     "evaluate truncated .pt": (
         EVALUATE + ["--checkpoint", "{bad}/truncated.pt"],
-        2,
+        1,
         "truncated.pt: unreadable",
     ),
     "evaluate foreign .pt": (
         EVALUATE + ["--checkpoint", "{bad}/foreign.pt"],
-        2,
+        1,
         "not a train-models checkpoint",
     ),
-    "evaluate list .pt": (EVALUATE + ["--checkpoint", "{bad}/list.pt"], 2, "holds a list"),
+    "evaluate list .pt": (EVALUATE + ["--checkpoint", "{bad}/list.pt"], 1, "holds a list"),
     "evaluate mislabelled .pt": (
         EVALUATE + ["--checkpoint", "{bad}/mislabelled.pt"],
-        2,
+        1,
         "do not fit model 'convlstm'",
     ),
     "evaluate unknown model .pt": (
         EVALUATE + ["--checkpoint", "{bad}/unknown_model.pt"],
-        2,
+        1,
         "not registered",
     ),
     "evaluate garbage safetensors": (
         EVALUATE + ["--checkpoint", "{bad}/garbage.safetensors"],
-        2,
+        1,
         "garbage.safetensors: unreadable safetensors",
     ),
     "evaluate safetensors without name": (
         EVALUATE + ["--checkpoint", "{bad}/nometa.safetensors"],
-        2,
+        1,
         "no model_name",
     ),
     "evaluate safetensors of other weights": (
         EVALUATE + ["--checkpoint", "{bad}/tmp.safetensors"],
-        2,
+        1,
         "do not fit model",
     ),
     "evaluate missing checkpoint": (
         EVALUATE + ["--checkpoint", "{root}/none.pt"],
-        2,
+        1,
         "none.pt: no checkpoint",
     ),
     "evaluate empty run folder": (
         EVALUATE + ["--checkpoint", "{bad}/empty"],
-        2,
+        1,
         "model.safetensors: no checkpoint",
     ),
     # evaluate: data and options
     "evaluate non-HDF5 data": (
         ["evaluate", "--checkpoint", "{run}", "--data", "{bad}/garbage.h5", "--out", "{out}"],
-        2,
+        1,
         "garbage.h5",
     ),
     "evaluate missing data": (
         ["evaluate", "--checkpoint", "{run}", "--data", "{root}/gone", "--out", "{out}"],
-        2,
+        1,
         "gone: no such file",
     ),
     "evaluate horizon 0": (EVALUATE + ["--checkpoint", "{run}", "--horizon", "0"], 2, "horizon"),
@@ -235,18 +236,18 @@ CASES = {
     # predict
     "predict garbage checkpoint": (
         PREDICT + ["--checkpoint", "{bad}/garbage.pt"],
-        2,
+        1,
         "garbage.pt: unreadable",
     ),
-    "predict mislabelled checkpoint": (PREDICT + ["--checkpoint", "{bad}/mislabelled.pt"], 2, "do not fit"),
+    "predict mislabelled checkpoint": (PREDICT + ["--checkpoint", "{bad}/mislabelled.pt"], 1, "do not fit"),
     "predict non-HDF5 input": (
         ["predict", "--checkpoint", "{run}", "--input", "{bad}/garbage.h5", "--out", "{out}.h5"],
-        2,
+        1,
         "garbage.h5",
     ),
     "predict missing input": (
         ["predict", "--checkpoint", "{run}", "--input", "{root}/none.h5", "--out", "{out}.h5"],
-        2,
+        1,
         "none.h5",
     ),
     "predict out in a file": (
@@ -256,8 +257,8 @@ CASES = {
     ),
     "predict horizon 0": (PREDICT + ["--checkpoint", "{run}", "--horizon", "-1"], 2, "must be >= 1"),
     # compare and config
-    "compare no report": (["compare", "{bad}/empty"], 2, "empty: no metrics.json"),
-    "compare garbage report": (["compare", "{bad}/report"], 2, "metrics.json: not a metrics.json"),
+    "compare no report": (["compare", "{bad}/empty"], 1, "empty: no metrics.json"),
+    "compare garbage report": (["compare", "{bad}/report"], 1, "metrics.json: not a metrics.json"),
     "config unknown preset": (["config", "--preset", "slow"], 2, "unknown preset 'slow'"),
     "config bad override": (["config", "window=short"], 2, "window must be an integer"),
 }
@@ -281,6 +282,12 @@ def test_broken_input(world, case):
 def test_the_corpus_covers_every_command():
     assert {args[0] for args, _, _ in CASES.values()} == {"fit", "evaluate", "predict", "compare", "config"}
     assert len(CASES) >= 45
+    assert {code for _, code, _ in CASES.values()} == {1, 2}  # both kinds: usage 2, data 1
+
+
+def test_the_exit_codes_are_documented_in_help():
+    text = " ".join(runner.invoke(app, ["--help"]).output.split())
+    assert "2 a refused option, flag or configuration value" in text and "1 data that cannot be used" in text
 
 
 def test_an_unforeseen_error_is_one_line_with_exit_1(world, monkeypatch):
@@ -301,4 +308,4 @@ def test_a_truncated_metrics_file_names_itself(world, tmp_path):
     report.mkdir()
     (report / "metrics.json").write_text(json.dumps({"meta": {}}))
     result = runner.invoke(app, ["compare", str(report)])
-    assert result.exit_code == 2 and "metrics.json: not a metrics.json" in result.output
+    assert result.exit_code == 1 and "metrics.json: not a metrics.json" in result.output

@@ -24,9 +24,31 @@ def run(*args: str, code: int = 0):
 
 
 def test_version_and_help():
+    """Each command's help shows its own summary and options; the top-level help documents the exit codes."""
     assert "gridgen 0." in run("--version").output
-    for command in ("synth", "convert", "inspect", "config", "formats"):
-        assert "--help" in run(command, "--help").output
+    summaries = {
+        "synth": ("Simulate drives through a procedural town", "--drives"),
+        "convert": ("Convert logs", "--on-error"),
+        "inspect": ("Summarise, verify or draw a shard", "--verify"),
+        "config": ("Print the effective grid configuration", "--preset"),
+        "formats": ("List the log formats", None),
+    }
+    for command, (summary, option) in summaries.items():
+        text = " ".join(run(command, "--help").output.split())
+        assert summary in text and (option is None or option in text), command
+    top = " ".join(run("--help").output.split())
+    assert "2 a refused option, flag or configuration value" in top and "1 data that cannot be used" in top
+
+
+def test_a_reader_module_that_fails_to_import_is_an_error(monkeypatch):
+    import gridgen.sources as sources
+
+    monkeypatch.setattr(sources, "_BUILTIN_LOADED", False)
+    monkeypatch.setattr(sources, "_BUILTIN", (*sources._BUILTIN, "no_such_reader"))
+    result = run("formats", code=1)
+    assert "gridgen.sources.no_such_reader" in result.output and len(result.output.strip().splitlines()) == 1
+    with pytest.raises(ModuleNotFoundError, match="no_such_reader"):
+        sources.formats()
 
 
 def test_synth_kitti_is_deterministic(tmp_path):
@@ -73,7 +95,7 @@ def test_convert_then_inspect(synth_kitti_root, tmp_path):
     run("inspect", shard, "--animate", tmp_path / "drive.gif", "--fps", 5)
     assert (tmp_path / "drive.gif").read_bytes()[:6] == b"GIF89a"
     run("inspect", shard, "--render", tmp_path / "g.png", "--frame", 99, code=1)
-    run("inspect", tmp_path / "missing.h5", code=2)
+    assert "missing.h5: no such file" in run("inspect", tmp_path / "missing.h5", code=1).output  # data: 1
 
 
 def test_inspect_verify_fails_on_a_bad_shard(synth_kitti_root, tmp_path):
@@ -143,12 +165,18 @@ def test_convert_on_error_and_workers(kitti_copy, tmp_path):
 
 
 def test_convert_refuses_bad_arguments(synth_kitti_root, tmp_path):
-    run("convert", synth_kitti_root, "-o", tmp_path, "--set", "grid.size=7", code=2)
-    run("convert", synth_kitti_root, "-o", tmp_path, "--set", "nonsense", code=2)
-    run("convert", synth_kitti_root, "-o", tmp_path, "--format", "nope", code=2)
-    run("convert", synth_kitti_root, "-o", tmp_path, "--nominal-rate", 0, code=2)
-    run("convert", synth_kitti_root, "-o", tmp_path, "--address", "127.0.0.1:1", code=2)
-    run("convert", tmp_path / "nowhere", "-o", tmp_path, code=2)
+    """Each refused option exits 2 with one line naming it; a missing input is data (1), not usage."""
+    refused = {
+        ("--set", "grid.size=7"): "grid.size must be an even integer",
+        ("--set", "nonsense"): "--set 'nonsense': expected section.field=value",
+        ("--format", "nope"): "--format 'nope' is not a known format",
+        ("--nominal-rate", 0): "nominal_rate_hz must be > 0",
+        ("--address", "127.0.0.1:1"): "--address is only used with --executor ray",
+    }
+    for args, message in refused.items():
+        output = run("convert", synth_kitti_root, "-o", tmp_path, *args, code=2).output
+        assert output.startswith("error: ") and message in output and len(output.strip().splitlines()) == 1
+    assert "nowhere: no such file" in run("convert", tmp_path / "nowhere", "-o", tmp_path, code=1).output
 
 
 def test_convert_lidar_odometry_poses(kitti_copy, tmp_path):

@@ -18,7 +18,7 @@ from conftest import drive_dirs
 from gridgen.config import GridConfig
 from gridgen.convert import ConvertOptions, boxes_to_grid, convert, read_manifest
 from gridgen.frame import empty_boxes
-from gridgen.inspect import verify
+from gridgen.shard_info import verify
 from gridgen.shards import Shard, find_shards, partial_path
 
 SMALL = GridConfig().with_overrides({"grid.size": 64})

@@ -4,6 +4,8 @@ PredNet family is also checked against the paper's parameter counts and its erro
 
 from __future__ import annotations
 
+import inspect
+
 import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
@@ -16,12 +18,11 @@ from models.layers import HEADS, EvidentialHead
 SIZE = (32, 32)
 STEPS = 6
 N_CONTEXT = 3
-PREDNETS = ("prednet", "prednet_taa", "prednet_saa")
+PREDNETS = ("prednet", "prednet_taa", "prednet_saa")  # the paper's models, which must be registered
+ERROR_MODE = [n for n in models.names() if models.info(n).error_mode]
 LEARNED = models.names(baselines=False)
 # Every learned model with each output head, and the non-learned baselines (which have one form).
 VARIANTS = [f"{n}:{head}" for n in LEARNED for head in HEADS] + models.names(baselines=True)
-# Models whose parameter shapes depend on the grid size are built for the small test grid.
-SMALL = {name: {"input_size": SIZE} for name in PREDNETS}
 
 
 def build_small(variant: str, seed: int = 0) -> torch.nn.Module:
@@ -32,7 +33,7 @@ def build_small(variant: str, seed: int = 0) -> torch.nn.Module:
     """
     name, _, head = variant.partition(":")
     torch.manual_seed(seed)
-    model = models.build(name, **SMALL.get(name, {}), **({"head": head} if head else {}))
+    model = models.build(name, **models.grid_kwargs(name, {"head": head} if head else {}, SIZE))
     for module in model.modules():
         if isinstance(module, EvidentialHead):
             torch.nn.init.normal_(module.conv.weight, std=0.3)
@@ -71,9 +72,32 @@ def learned(variants: list[str]) -> list[str]:
 
 
 def test_paper_models_are_registered():
-    assert set(PREDNETS) <= set(models.names())
+    assert set(PREDNETS) <= set(models.names()) and set(PREDNETS) <= set(ERROR_MODE)
     with pytest.raises(KeyError, match="unknown model"):
         models.build("no_such_model")
+
+
+@pytest.mark.parametrize("name", models.names())
+def test_registered_facts_match_the_model(name):
+    """The registry's facts are what the model does: grid-sized builders take input_size (and refuse a
+    grid of another size), error-mode forwards take return_errors, baselines have nothing to train."""
+    entry = models.info(name)
+    takes_size = "input_size" in inspect.signature(entry.builder).parameters or _builds_with_size(name)
+    assert entry.grid_sized == takes_size
+    model = models.build(name, **models.grid_kwargs(name, {}, SIZE))
+    assert entry.error_mode == ("return_errors" in inspect.signature(model.forward).parameters)
+    assert entry.baseline == (sum(p.numel() for p in model.parameters() if p.requires_grad) == 0)
+    for preset, kwargs in entry.presets.items():
+        built = models.build(name, **models.grid_kwargs(name, kwargs, SIZE))
+        assert isinstance(built, torch.nn.Module), preset
+
+
+def _builds_with_size(name: str) -> bool:
+    try:
+        models.build(name, input_size=SIZE)
+    except TypeError:
+        return False
+    return True
 
 
 @pytest.mark.parametrize("name", learned(VARIANTS))
@@ -205,7 +229,7 @@ def test_prednet_variants_run_with_overrides(name, overrides):
     assert errors.shape == (1, STEPS, model.n_layers)
 
 
-@pytest.mark.parametrize("name", PREDNETS)
+@pytest.mark.parametrize("name", ERROR_MODE)
 def test_prednet_errors_compare_against_frames_then_previous_prediction(name):
     model = build_small(name).eval()
     frames = sample_frames()
@@ -261,7 +285,7 @@ def test_every_predicted_frame_of_an_evidential_model_is_a_valid_mass(name, seed
 def test_an_untrained_residual_head_repeats_the_last_known_grid(name):
     """Zero-initialised corrections: prediction t is frame t − 1 in context, then the last prediction."""
     torch.manual_seed(0)
-    model = models.build(name, **SMALL.get(name, {}), head="evidential").eval()
+    model = models.build(name, **models.grid_kwargs(name, {"head": "evidential"}, SIZE)).eval()
     frames = sample_frames()
     with torch.no_grad():
         out = model(frames, N_CONTEXT)

@@ -13,9 +13,9 @@ from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 from gridgen.shards import Shard, dequantize_masses, quantize_masses
+from pipelines.checkpoint import load_trained
 from pipelines.cli import app
 from pipelines.predict import rollout, window_starts
-from pipelines.train import load_trained
 
 runner = CliRunner()
 
@@ -102,7 +102,7 @@ def test_fit_reports_errors(shards, tmp_path, config_file):
         config_file,
         "model_kwargs.nan_after=1",
     )
-    assert result.exit_code == 2 and "at step 2" in result.output
+    assert result.exit_code == 1 and "at step 2" in result.output  # diverged: the data/run, not the usage
     result = invoke("fit", "--out", tmp_path / "nothing", "--resume")
     assert result.exit_code == 2 and "config.toml" in result.output
     result = invoke("fit", "--data", shards, "--model", "persistence", "--out", tmp_path / "p")
@@ -123,7 +123,8 @@ def test_config_prints_the_resolved_toml(config_file):
     assert result.exit_code == 0 and "epochs = 200\n" in result.output
     result = invoke("config", "--config", config_file, "seed=7")
     assert "epochs = 1\n" in result.output and "seed = 7\n" in result.output
-    assert invoke("config", "--preset", "nope").exit_code == 2
+    refused = invoke("config", "--preset", "nope")
+    assert refused.exit_code == 2 and "error: unknown preset 'nope'" in refused.output
 
 
 def test_the_cpu_preset_sizes_each_model_and_turns_the_evidential_head_on():
@@ -196,7 +197,7 @@ def test_evaluate_uses_the_runs_split_and_checkpoint_files(run, shards, tmp_path
 
 
 def test_a_perfect_prediction_scores_perfectly(shards, tmp_path):
-    from pipelines.train import save_weights
+    from pipelines.checkpoint import save_weights
 
     weights = tmp_path / "oracle.safetensors"
     save_weights({"unused": torch.zeros(1)}, "_oracle_test_model", {}, weights)
@@ -230,7 +231,8 @@ def test_compare_writes_the_table(report, tmp_path):
         meta["training_horizon"]["is"]["mean"], rel=1e-5
     )
     assert [r["baseline"] for r in rows] == ["0", "0", "1", "1", "1"]
-    assert invoke("compare", tmp_path / "nothing").exit_code == 2
+    missing = invoke("compare", tmp_path / "nothing")
+    assert missing.exit_code == 1 and "nothing: no metrics.json" in missing.output
 
 
 def test_evaluate_a_baseline_on_the_windows_a_run_would_score(run, shards, tmp_path):
@@ -355,7 +357,7 @@ def test_predict_defaults_and_errors(run, shards, tmp_path):
     assert len(pred) == 3 * 15 and pred.attrs["source_frame"][-1] == 30 + 5 + 14
     assert pred.timestamps_ns[-1] == 39 * 100_000_000 + 10 * 100_000_000
     bad = invoke("predict", "--checkpoint", tmp_path / "none.pt", "--input", out, "--out", tmp_path / "x.h5")
-    assert bad.exit_code == 2 and "no checkpoint" in bad.output
+    assert bad.exit_code == 1 and "no checkpoint" in bad.output
 
 
 def test_fit_never_destroys_an_existing_run(shards, config_file, tmp_path):

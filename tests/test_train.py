@@ -16,17 +16,11 @@ from pipelines_fixtures import TINY, TinyPredictor, one_torch_thread, registered
 from safetensors.torch import load_file
 
 import models
+from pipelines import config as cf
 from pipelines import train as tr
-from pipelines.train import (
-    TrainConfig,
-    TrainConfigError,
-    TrainingDiverged,
-    epoch_order,
-    load_train_config,
-    load_trained,
-    stage_loss,
-    train,
-)
+from pipelines.checkpoint import load_trained
+from pipelines.config import TrainConfig, TrainConfigError, load_train_config
+from pipelines.train import TrainingDiverged, epoch_order, stage_loss, train
 
 FIXTURES = Path(__file__).with_name("pipelines_fixtures.py")
 REPO = Path(__file__).resolve().parents[1]
@@ -340,14 +334,14 @@ def test_ddp_on_two_gloo_processes_matches_one_process_with_twice_the_batch(shar
 
 def test_split_modes(shards):
     kitti = ["2011_09_26_drive_0005_sync", "2011_09_26_drive_0001_sync"]
-    assert tr.make_split(TrainConfig(), kitti) == tr.SplitSpec.kitti()
-    ratios = tr.make_split(TrainConfig(split_ratios=[0.5, 0.25, 0.25], split_seed=4), ["a", "b"])
+    assert cf.make_split(TrainConfig(), kitti) == cf.SplitSpec.kitti()
+    ratios = cf.make_split(TrainConfig(split_ratios=[0.5, 0.25, 0.25], split_seed=4), ["a", "b"])
     assert ratios.ratios == (0.5, 0.25, 0.25) and ratios.seed == 4 and not ratios.explicit
-    lists = tr.make_split(TrainConfig(split="lists", val_logs=["a"], test_logs=["b"]), ["a", "b", "c"])
+    lists = cf.make_split(TrainConfig(split="lists", val_logs=["a"], test_logs=["b"]), ["a", "b", "c"])
     assert lists.assign(["a", "b", "c"]) == {"train": ["c"], "val": ["a"], "test": ["b"]}
-    assert tr.make_split(TrainConfig(split="ratios"), kitti).explicit is False
+    assert cf.make_split(TrainConfig(split="ratios"), kitti).explicit is False
     # explicit lists win over the KITTI names in "auto" (synthetic drives share the KITTI naming)
-    chosen = tr.make_split(TrainConfig(val_logs=["2011_09_26_drive_0001_sync"]), kitti)
+    chosen = cf.make_split(TrainConfig(val_logs=["2011_09_26_drive_0001_sync"]), kitti)
     assert chosen.assign(kitti)["val"] == ["2011_09_26_drive_0001_sync"]
 
 
@@ -366,3 +360,16 @@ def test_bf16_autocast_and_compile_switches(shards, tmp_path, monkeypatch):
     if not torch.cuda.is_available():
         with pytest.raises(TrainConfigError, match="CUDA is not available"):
             train(tiny(shards, tmp_path / "cuda", "device=cuda"))
+
+
+def test_key_value_values_coerce_the_same_for_grid_and_training():
+    """One coercion for both configurations: "yes"/"no" are booleans, a bad number names its key."""
+    from gridgen.config import ConfigError, load_config
+
+    assert load_train_config(overrides=["compile=yes", "progress=no"]).compile is True
+    assert load_train_config(overrides=["progress=no"]).progress is False
+    assert load_config(overrides={"grid.anchor_on_cell_centre": "yes"}).grid.anchor_on_cell_centre is True
+    with pytest.raises(TrainConfigError, match="epochs must be an integer"):
+        load_train_config(overrides=["epochs=2.5"])
+    with pytest.raises(ConfigError, match="grid.size must be an integer"):
+        load_config(overrides={"grid.size": "2.5"})

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from gridgen.errors import ReaderError
+from gridgen.errors import ReaderError, UsageError
 from gridgen.sources.base import LogSource, SourceOptions, raise_error
 
 _SOURCES: dict[str, type[LogSource]] = {}
@@ -34,7 +34,7 @@ def source_class(fmt: str) -> type[LogSource]:
     try:
         return _SOURCES[fmt]
     except KeyError:
-        raise ValueError(f"unknown format {fmt!r}; known: {', '.join(sorted(_SOURCES))}") from None
+        raise UsageError(f"unknown format {fmt!r}; known: {', '.join(sorted(_SOURCES))}") from None
 
 
 def find_logs(
@@ -84,19 +84,16 @@ def _describe(exc: BaseException) -> str:
 
 
 def _load_builtin() -> None:
-    """Import the built-in reader modules once, so that they register themselves."""
+    """Import the built-in reader modules once, so that they register themselves; a module that fails to
+    import is an error (raised here), never a format silently missing from ``formats()``."""
     global _BUILTIN_LOADED
     if _BUILTIN_LOADED:
         return
-    _BUILTIN_LOADED = True
     import importlib
 
     for module in _BUILTIN:
-        try:
-            importlib.import_module(f"gridgen.sources.{module}")
-        except ModuleNotFoundError as exc:  # a module not written yet or an optional dependency missing
-            if not exc.name or not exc.name.startswith("gridgen.sources"):
-                raise
+        importlib.import_module(f"gridgen.sources.{module}")
+    _BUILTIN_LOADED = True
 
 
 # Each module registers one or more readers with @register_source.

@@ -10,7 +10,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from gridgen.errors import FrameError
+from gridgen.errors import FrameError, UsageError
 from gridgen.frame import Frame
 
 POSE_MODES = ("auto", "identity", "lidar-odometry")
@@ -97,14 +97,15 @@ class SourceOptions:
 
     def __post_init__(self) -> None:
         if self.poses not in POSE_MODES:
-            raise ValueError(f"poses must be one of {POSE_MODES}, got {self.poses!r}")
+            raise UsageError(f"poses must be one of {POSE_MODES}, got {self.poses!r}")
         if self.returns not in ("first", "both"):
-            raise ValueError(f"returns must be 'first' or 'both', got {self.returns!r}")
+            raise UsageError(f"returns must be 'first' or 'both', got {self.returns!r}")
         if self.nominal_rate_hz <= 0:
-            raise ValueError("nominal_rate_hz must be > 0")
+            raise UsageError("nominal_rate_hz must be > 0")
 
 
-OnError = Callable[[FrameError], None]
+FrameErrorHandler = Callable[[FrameError], None]
+"""What a reader calls with each bad sweep: raise it (``raise_error``) or record it and go on."""
 
 
 def raise_error(error: FrameError) -> None:
@@ -150,11 +151,11 @@ class LogSource(ABC):
         ...
 
     @abstractmethod
-    def read_frames(self, on_error: OnError = raise_error) -> Iterator[Frame]:
+    def read_frames(self, on_error: FrameErrorHandler = raise_error) -> Iterator[Frame]:
         """Sweeps in time order with the log's own poses; bad sweeps go to ``on_error``."""
         ...
 
-    def frames(self, on_error: OnError = raise_error) -> Iterator[Frame]:
+    def frames(self, on_error: FrameErrorHandler = raise_error) -> Iterator[Frame]:
         """Sweeps in time order; with ``poses="lidar-odometry"`` their poses are estimated by ICP."""
         frames = self.read_frames(on_error)
         if self.options.poses == "lidar-odometry":
@@ -163,7 +164,7 @@ class LogSource(ABC):
             frames = estimate_poses(frames, on_error=on_error)
         return self._checked(frames, on_error)
 
-    def _checked(self, frames: Iterator[Frame], on_error: OnError) -> Iterator[Frame]:
+    def _checked(self, frames: Iterator[Frame], on_error: FrameErrorHandler) -> Iterator[Frame]:
         """Every reader's sweeps pass one value check: time in int64 ns, a usable pose (else a FrameError)."""
         for frame in frames:
             where = frame.source or self.path

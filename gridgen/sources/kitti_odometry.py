@@ -16,8 +16,8 @@ from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
 from gridgen.sources import register_source
 from gridgen.sources.base import (
+    FrameErrorHandler,
     LogSource,
-    OnError,
     check_time_ns,
     identity_with_file,
     raise_error,
@@ -173,7 +173,7 @@ class KittiOdometrySource(LogSource):
             )
         return [i / self.options.nominal_rate_hz for i in range(count)]
 
-    def read_frames(self, on_error: OnError = raise_error) -> Iterator[Frame]:
+    def read_frames(self, on_error: FrameErrorHandler = raise_error) -> Iterator[Frame]:
         """Sweeps in order with their velodyne poses; bad sweeps go to ``on_error``."""
         sweeps = self.sweeps
         frames = self._read_frames(sweeps, self._poses(), self._times(len(sweeps)), on_error)
@@ -184,7 +184,7 @@ class KittiOdometrySource(LogSource):
         sweeps: list[Path],
         poses: list[np.ndarray | str] | None,
         times: list[float | str],
-        on_error: OnError,
+        on_error: FrameErrorHandler,
     ) -> Iterator[Frame]:
         last_t_ns: int | None = None
         for index, sweep in enumerate(sweeps):

@@ -19,8 +19,8 @@ from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import BOX_DTYPE, Frame, empty_boxes, is_moving
 from gridgen.sources import register_source
 from gridgen.sources.base import (
+    FrameErrorHandler,
     LogSource,
-    OnError,
     check_time_ns,
     identity_with_file,
     raise_error,
@@ -173,7 +173,7 @@ class KittiRawDrive(LogSource):
                 stamps.append(-1)
         return stamps
 
-    def read_frames(self, on_error: OnError = raise_error) -> Iterator[Frame]:
+    def read_frames(self, on_error: FrameErrorHandler = raise_error) -> Iterator[Frame]:
         poses = self._poses()
         times = self._times()
         boxes = self._boxes(poses, times)

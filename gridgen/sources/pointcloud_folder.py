@@ -21,7 +21,7 @@ import numpy as np
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
 from gridgen.sources import register_source
-from gridgen.sources.base import LogSource, OnError, check_time_ns, identity_with_file, raise_error
+from gridgen.sources.base import FrameErrorHandler, LogSource, check_time_ns, identity_with_file, raise_error
 from gridgen.sources.kitti_odometry import read_pose_file, read_times
 from gridgen.sources.points import INTENSITY_NAMES, check_regular_file, finite_points
 
@@ -470,7 +470,7 @@ class PointCloudFolderSource(LogSource):
             )
         return read_pose_file(pose_path)
 
-    def read_frames(self, on_error: OnError = raise_error) -> Iterator[Frame]:
+    def read_frames(self, on_error: FrameErrorHandler = raise_error) -> Iterator[Frame]:
         """Sweeps in name order; bad sweeps go to ``on_error``."""
         sweeps = self.sweeps
         frames = self._read_frames(sweeps, self._times(sweeps), self._poses(), on_error)

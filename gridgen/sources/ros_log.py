@@ -23,7 +23,7 @@ import numpy as np
 
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
-from gridgen.sources.base import LogSource, OnError, raise_error
+from gridgen.sources.base import FrameErrorHandler, LogSource, raise_error
 from gridgen.sources.pointcloud2 import decode_message
 from gridgen.sources.tf import TfBuffer, TfError, TfExtrapolationError, frame_name
 
@@ -209,7 +209,7 @@ class RosLogSource(LogSource):
                 ].count
         return self._count
 
-    def read_frames(self, on_error: OnError = raise_error) -> Iterator[Frame]:
+    def read_frames(self, on_error: FrameErrorHandler = raise_error) -> Iterator[Frame]:
         """Sweeps of the PointCloud2 topic in log order, each with its pose in the fixed frame.
 
         With ``poses="lidar-odometry"`` :meth:`frames` replaces the poses by an ICP estimate.
@@ -217,7 +217,7 @@ class RosLogSource(LogSource):
         sweeps = self._sweeps(on_error)
         return sweeps
 
-    def _sweeps(self, on_error: OnError) -> Iterator[Frame]:
+    def _sweeps(self, on_error: FrameErrorHandler) -> Iterator[Frame]:
         """The decoded sweeps with the log's poses (identity when the options say so)."""
         with self.open_log() as log:
             topics = log.topics()

@@ -13,8 +13,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from gridgen.errors import GridgenError
 
-class TfError(LookupError):
+
+class TfError(GridgenError, LookupError):
     """A transform cannot be looked up (unknown frame, broken chain, time outside the samples)."""
 
 

@@ -19,10 +19,10 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from gridgen.errors import FrameError, ReaderError
+from gridgen.errors import FrameError, GridgenError, ReaderError
 from gridgen.frame import Frame, empty_boxes
 from gridgen.sources import register_source
-from gridgen.sources.base import LogSource, OnError, check_time_ns, raise_error
+from gridgen.sources.base import FrameErrorHandler, LogSource, check_time_ns, raise_error
 from gridgen.sources.tf import invert
 from gridgen.sources.waymo_v2 import (
     LASER_IDS,
@@ -140,7 +140,7 @@ def write_record(handle, data: bytes) -> None:
 # ----------------------------------------------------------------------------------- protobuf wire format
 
 
-class WireError(ValueError):
+class WireError(GridgenError, ValueError):
     """Bytes that are not a valid protobuf message."""
 
 
@@ -446,12 +446,12 @@ class WaymoV1Source(LogSource):
             raise ReaderError(self.path, f"unknown Waymo lidar(s) {unknown}; known: {', '.join(LASER_IDS)}")
         return {LASER_IDS[n.upper()] for n in self.options.lidars}
 
-    def read_frames(self, on_error: OnError = raise_error) -> Iterator[Frame]:
+    def read_frames(self, on_error: FrameErrorHandler = raise_error) -> Iterator[Frame]:
         """Sweeps in file order (which is time order); corrupt records go to ``on_error``."""
         frames = self._read_frames(self.wanted_lasers(), on_error)
         return frames
 
-    def _read_frames(self, lasers: set[int], on_error: OnError) -> Iterator[Frame]:
+    def _read_frames(self, lasers: set[int], on_error: FrameErrorHandler) -> Iterator[Frame]:
         last_t: int | None = None
         both = self.options.returns == "both"
         for index, payload in iter_records(self.path):

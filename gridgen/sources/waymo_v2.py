@@ -26,7 +26,7 @@ import pyarrow.parquet as pq
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame, empty_boxes, is_moving
 from gridgen.sources import register_source
-from gridgen.sources.base import LogSource, OnError, check_time_ns, raise_error
+from gridgen.sources.base import FrameErrorHandler, LogSource, check_time_ns, raise_error
 from gridgen.sources.tf import invert
 
 LASER_NAMES = {1: "TOP", 2: "FRONT", 3: "SIDE_LEFT", 4: "SIDE_RIGHT", 5: "REAR"}
@@ -35,7 +35,6 @@ TOP = 1
 BOX_CATEGORIES = {0: b"unknown", 1: b"vehicle", 2: b"pedestrian", 3: b"sign", 4: b"cyclist"}
 
 COMPONENTS = ("lidar", "lidar_calibration", "vehicle_pose", "lidar_box", "lidar_pose")
-KEY_SEGMENT = "key.segment_context_name"
 KEY_TIME = "key.frame_timestamp_micros"
 KEY_LASER = "key.laser_name"
 KEY_OBJECT = "key.laser_object_id"
@@ -353,7 +352,7 @@ class WaymoV2Source(LogSource):
             raise ReaderError(self.path, f"cannot read lidar component: {exc}") from None
         return len(np.unique(times))
 
-    def read_frames(self, on_error: OnError = raise_error) -> Iterator[Frame]:
+    def read_frames(self, on_error: FrameErrorHandler = raise_error) -> Iterator[Frame]:
         """Sweeps in time order: every wanted lidar merged, in the TOP lidar's frame."""
         lidar = LaserRows(self.path)
         pixel_poses = (
@@ -478,7 +477,7 @@ class _SegmentReading:
             f"{LIDAR}.range_image_return{r}.{part}" for r in self.returns for part in ("values", "shape")
         ]
 
-    def frames(self, on_error: OnError) -> Iterator[Frame]:
+    def frames(self, on_error: FrameErrorHandler) -> Iterator[Frame]:
         """Sweeps in time order; bad frames go to ``on_error``."""
         for frame_index, t_us in enumerate(self.lidar.times()):
             try:

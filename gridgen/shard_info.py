@@ -9,24 +9,14 @@ from pathlib import Path
 import numpy as np
 
 from gridgen.config import GridConfig
-from gridgen.convert import file_sha256, read_manifest
-from gridgen.dst import pignistic
+from gridgen.dst import FREE_THRESHOLD, OCCUPIED_THRESHOLD, pignistic_of_masses
 from gridgen.errors import GridgenError, ShardError
-from gridgen.shards import REQUIRED_ATTRS, SHARD_BOX_DTYPE, Shard, check_integrity, dequantize_masses
-
-# Cells are counted by their pignistic probability with the thresholds the Image Similarity metric uses.
-OCCUPIED_P = 0.85
-FREE_P = 0.20
-
-
-def pignistic_u8(masses: np.ndarray) -> np.ndarray:
-    """Pignistic probability P(O) = m_O + ½·m_Θ from uint8 (…, 2, H, W) masses."""
-    m = dequantize_masses(masses)
-    return pignistic(m[..., 0, :, :], m[..., 1, :, :])
+from gridgen.shards import REQUIRED_ATTRS, SHARD_BOX_DTYPE, Shard, check_integrity, file_sha256, read_manifest
 
 
 def summarize(path: str | Path, block: int = 64) -> dict:
-    """Frames, duration, grid, cell-class fractions, boxes and configuration of one shard.
+    """Frames, duration, grid, cell-class fractions, boxes and configuration of one shard; cells are
+    classed by their pignistic P with the thresholds of the Image Similarity metric (``gridgen.dst``).
 
     A shard whose data cannot be read (a damaged chunk) raises :class:`ShardError` naming it.
     """
@@ -41,9 +31,9 @@ def _summarize(path: str | Path, block: int) -> dict:
         n = len(shard)
         counts = np.zeros(3, dtype=np.int64)
         for start in range(0, n, block):
-            p = pignistic_u8(shard.masses(start, min(start + block, n)))
-            occupied = int((p >= OCCUPIED_P).sum())
-            free = int((p < FREE_P).sum())
+            p = pignistic_of_masses(shard.masses(start, min(start + block, n)))
+            occupied = int((p >= OCCUPIED_THRESHOLD).sum())
+            free = int((p < FREE_THRESHOLD).sum())
             counts += (occupied, free, p.size - occupied - free)
         stamps = shard.timestamps_ns
         boxes = shard.boxes
@@ -86,7 +76,7 @@ def format_summary(info: dict) -> str:
         f"({size * info['resolution_m']:.1f} m square), frame mode {info['frame_mode']}",
         f"poses        {info['pose_source']}",
         f"cells        occupied {f['occupied']:.1%}  free {f['free']:.1%}  unknown {f['unknown']:.1%}"
-        f"  (P >= {OCCUPIED_P}, P < {FREE_P})",
+        f"  (P >= {OCCUPIED_THRESHOLD}, P < {FREE_THRESHOLD})",
         f"boxes        {info['boxes']} ({info['moving_boxes']} moving) in {info['tracks']} tracks",
         f"measurements {'stored' if info['has_measurements'] else 'not stored'}",
         f"written by   gridgen {info['gridgen_version']} at {info['created_utc']}",
