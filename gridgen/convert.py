@@ -257,7 +257,7 @@ def _run_ray(tasks: list[LogTask], options: ConvertOptions) -> Iterator[LogResul
     try:
         import ray
     except ImportError:
-        raise UsageError("--executor ray needs Ray: pip install 'gridgen[ray]'") from None
+        raise UsageError("--executor ray needs Ray: pip install -e '.[ray]'") from None
     started_here = not ray.is_initialized()
     if started_here:
         try:

@@ -43,7 +43,7 @@ from gridgen.dst import pignistic
 from gridgen.errors import GridgenError, ShardError
 from gridgen.shards import Shard, dequantize_masses
 
-INSTALL_HINT = "pip install 'gridgen[foxglove]'"
+INSTALL_HINT = "pip install -e '.[foxglove]'"
 BOX_HEIGHT_M = 1.5  # shards store no box heights: cubes get one by category, this one otherwise
 CATEGORY_HEIGHT_M = {b"pedestrian": 1.75, b"cyclist": 1.75, b"truck": 3.2, b"bus": 3.2, b"tram": 3.4}
 MOVING_RGBA = (220 / 255, 40 / 255, 40 / 255, 0.6)  # the colours of gridgen/render.py

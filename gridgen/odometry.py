@@ -354,9 +354,7 @@ def _use_open3d(settings: IcpSettings) -> bool:
     if settings.backend == "numpy":
         return False
     if settings.backend == "open3d" and not have_open3d():
-        raise ImportError(
-            "IcpSettings(backend='open3d') needs the open3d extra: pip install 'gridgen[open3d]'"
-        )
+        raise ImportError("IcpSettings(backend='open3d') needs the open3d extra: pip install -e '.[open3d]'")
     return have_open3d()
 
 

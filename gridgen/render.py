@@ -108,13 +108,11 @@ def _write_mp4(frames, out: Path, fps: float) -> None:
     try:
         import imageio.v2 as imageio
     except ImportError:
-        raise GridgenError(
-            "MP4 output needs imageio and imageio-ffmpeg: pip install 'gridgen[video]'"
-        ) from None
+        raise GridgenError("MP4 output needs imageio and imageio-ffmpeg: pip install -e '.[video]'") from None
     try:
         writer = imageio.get_writer(out, fps=fps, codec="libx264", macro_block_size=1)
     except (ImportError, ValueError, RuntimeError) as exc:
-        raise GridgenError(f"MP4 output needs imageio-ffmpeg: pip install 'gridgen[video]' ({exc})") from None
+        raise GridgenError(f"MP4 output needs imageio-ffmpeg: pip install -e '.[video]' ({exc})") from None
     with writer:
         for image in frames:
             writer.append_data(np.asarray(image))

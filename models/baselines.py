@@ -100,7 +100,7 @@ def _cv2() -> Any:
         import cv2
     except ImportError as exc:  # pragma: no cover - a declared dependency of the torch extra
         raise ImportError(
-            "the flow baseline needs OpenCV: pip install opencv-python-headless (part of gridgen[torch])"
+            "the flow baseline needs OpenCV: pip install opencv-python-headless (part of the torch extra)"
         ) from exc
     return cv2
 

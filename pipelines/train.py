@@ -250,7 +250,7 @@ class RunLog:
                 from torch.utils.tensorboard import SummaryWriter
             except ImportError as exc:
                 raise TrainConfigError(
-                    "tensorboard = true needs the tensorboard package (pip install 'gridgen[tensorboard]')"
+                    "tensorboard = true needs the tensorboard package (pip install -e '.[tensorboard]')"
                 ) from exc
             self.tb = SummaryWriter(str(run / "tensorboard"))
 

@@ -343,7 +343,7 @@ def test_missing_sdk_names_the_install_command(converted, tmp_path, monkeypatch)
         export_mcap(shard_paths(converted)[:1], tmp_path / "x.mcap")
     result = run("export", shard_paths(converted)[0], "--out", tmp_path / "x.mcap", code=1)
     assert result.output.strip().splitlines() == [
-        "error: MCAP export needs the Foxglove SDK: pip install 'gridgen[foxglove]'"
+        "error: MCAP export needs the Foxglove SDK: pip install -e '.[foxglove]'"
     ]
     assert not (tmp_path / "x.mcap").exists()
 
