@@ -22,7 +22,9 @@ class ModelInfo:
     ``input_size=(H, W)``. ``error_mode``: its forward also takes ``return_errors=True`` and then returns
     ``(predictions, errors)``, PredNet's per-layer errors for the "t+1" error-mode loss. ``presets``: the
     build arguments of each training preset. ``plot_style``: (colour, marker) in the reports' figures
-    (None: the reports pick one from a fixed cycle).
+    (None: the reports pick one from a fixed cycle). ``legacy_state``: maps a state dict saved before the
+    ConvLSTM cells were merged (a checkpoint without ``gate_order``) to today's layout; None when the model's
+    layout never changed.
     """
 
     name: str
@@ -33,6 +35,7 @@ class ModelInfo:
     grid_sized: bool = False
     error_mode: bool = False
     plot_style: tuple[str, str | None] | None = None
+    legacy_state: Callable[[dict[str, Any]], dict[str, Any]] | None = None
 
     def preset_kwargs(self, preset: str) -> dict[str, Any]:
         """The build arguments of a training preset (e.g. "quick", "cpu"); {} for the paper's sizes."""
@@ -51,6 +54,7 @@ def register_model(
     grid_sized: bool = False,
     error_mode: bool = False,
     plot_style: tuple[str, str | None] | None = None,
+    legacy_state: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
 ) -> Builder | Callable[[Builder], Builder]:
     """Record ``fn`` under its function name: ``@register_model``, or with the facts of ``ModelInfo``, e.g.
     ``@register_model(grid_sized=True, presets={"quick": {...}})``, so the pipelines never guess them."""
@@ -60,7 +64,15 @@ def register_model(
         if name in _MODELS:
             raise ValueError(f"model {name!r} is already registered")
         _MODELS[name] = ModelInfo(
-            name, builder, baseline, uses_poses, dict(presets or {}), grid_sized, error_mode, plot_style
+            name,
+            builder,
+            baseline,
+            uses_poses,
+            dict(presets or {}),
+            grid_sized,
+            error_mode,
+            plot_style,
+            legacy_state,
         )
         return builder
 

@@ -36,8 +36,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from models._registry import register_model
-from models.convlstm import ConvLSTMCell, LSTMState, check_frames, rollout
-from models.layers import EvidentialHead, check_head
+from models.convlstm import check_frames, recurrent_cell, rollout, upgrade_legacy_state
+from models.layers import ConvLSTMCell, EvidentialHead, LSTMState, check_head
 
 
 def apply_kernels(previous: torch.Tensor, kernels: torch.Tensor) -> torch.Tensor:
@@ -88,7 +88,7 @@ class CDNA(nn.Module):
         self.kernel_pool = kernel_pool
 
         def lstm(a: int, b: int) -> ConvLSTMCell:
-            return ConvLSTMCell(in_channels=a, hidden=b, kernel_size=lstm_kernel_size)
+            return recurrent_cell(a, b, lstm_kernel_size, forget_bias=1.0)
 
         self.enc0 = nn.Conv2d(in_channels, c1, 5, stride=2, padding=2, bias=False)
         self.enc0_norm = _norm(c1)
@@ -127,9 +127,8 @@ class CDNA(nn.Module):
         new: list[LSTMState] = []
 
         def recur(k: int, x: torch.Tensor) -> torch.Tensor:
-            h, s = self.lstm[k](x, old[k])
-            new.append(s)
-            return self.lstm_norms[k](h)
+            new.append(self.lstm[k](x, old[k]))
+            return self.lstm_norms[k](new[-1].h)
 
         enc0 = F.relu(self.enc0_norm(self.enc0(previous)))
         hidden2 = recur(1, recur(0, enc0))
@@ -172,6 +171,7 @@ CDNA_SMALL = [8, 8, 16, 16, 32, 16, 8]
         "cpu": {"lstm_channels": CDNA_SMALL, "head": "evidential"},
     },
     plot_style=("grey", None),
+    legacy_state=upgrade_legacy_state,
 )
 def cdna(**overrides: Any) -> CDNA:
     """CDNA at its default configuration (10 kernels of 5×5, 7,414,277 parameters), with overrides."""

@@ -27,10 +27,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from models._registry import register_model
-from models.layers import EvidentialHead, GlobalMotion, check_head, check_motion
+from models.layers import ConvLSTMCell, EvidentialHead, GlobalMotion, LSTMState, check_head, check_motion
 
 State = TypeVar("State")
-LSTMState = tuple[torch.Tensor, torch.Tensor]
 
 
 def check_frames(frames: torch.Tensor, n_context: int, channels: int) -> None:
@@ -58,28 +57,34 @@ def rollout(
     return torch.stack(predictions, dim=1)
 
 
-class ConvLSTMCell(nn.Module):
-    """Convolutional LSTM cell without peepholes: gates from one convolution over [x, h]."""
+LEGACY_GATE_ROWS = (0, 1, 3, 2)
+"""Gate blocks of a cell saved before the cells were merged (i, f, o, c̃), in today's order (i, f, c̃, o)."""
 
-    def __init__(self, *, in_channels: int, hidden: int, kernel_size: int = 3, forget_bias: float = 1.0):
-        super().__init__()
-        if kernel_size % 2 != 1:
-            raise ValueError(f"kernel_size must be odd, got {kernel_size}")
-        self.hidden = hidden
-        self.gates = nn.Conv2d(in_channels + hidden, 4 * hidden, kernel_size, padding=kernel_size // 2)
-        with torch.no_grad():
-            self.gates.bias[hidden : 2 * hidden].fill_(forget_bias)
 
-    def forward(self, x: torch.Tensor, state: LSTMState | None) -> tuple[torch.Tensor, LSTMState]:
-        """Advance one step; ``state`` is (h, c) or None for zeros. Returns (h, (h, c))."""
-        if state is None:
-            zeros = x.new_zeros(x.shape[0], self.hidden, *x.shape[2:])
-            state = (zeros, zeros)
-        h, c = state
-        i, f, o, g = self.gates(torch.cat([x, h.to(x.dtype)], dim=1)).chunk(4, dim=1)
-        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-        h = torch.sigmoid(o) * torch.tanh(c)
-        return h, (h, c)
+def from_legacy_gates(tensor: torch.Tensor) -> torch.Tensor:
+    """A gate convolution's weight or bias (4·C rows, legacy order i, f, o, c̃) in today's order."""
+    blocks = tensor.chunk(4, dim=0)
+    return torch.cat([blocks[k] for k in LEGACY_GATE_ROWS], dim=0)
+
+
+def upgrade_legacy_state(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A ``convlstm``/``cdna`` state dict saved before the cells were merged, in today's gate order (the
+    parameter names are unchanged; every ``*.gates.weight``/``*.gates.bias`` has its rows reordered)."""
+    return {
+        k: from_legacy_gates(v) if k.endswith((".gates.weight", ".gates.bias")) else v
+        for k, v in state.items()
+    }
+
+
+def recurrent_cell(in_channels: int, hidden: int, kernel_size: int, forget_bias: float) -> ConvLSTMCell:
+    """The zoo's ConvLSTM cell as the ConvLSTM and CDNA baselines use it: no peepholes, the forget gate's
+    learned bias starting at ``forget_bias``, and its weights drawn exactly as before the cells were merged
+    (the same random draws, moved from the legacy gate order), so a seeded build is unchanged."""
+    cell = ConvLSTMCell(in_channels, hidden, kernel_size, forget_bias_init=forget_bias)
+    with torch.no_grad():
+        cell.gates.weight.copy_(from_legacy_gates(cell.gates.weight))
+        cell.gates.bias.copy_(from_legacy_gates(cell.gates.bias))
+    return cell
 
 
 class ConvLSTM(nn.Module):
@@ -106,15 +111,9 @@ class ConvLSTM(nn.Module):
         self.down = nn.ModuleList(
             nn.Conv2d(a, b, 3, stride=2, padding=1) for a, b in zip(widths[:-1], channels, strict=True)
         )
-        self.encoder = nn.ModuleList(
-            ConvLSTMCell(in_channels=c, hidden=c, kernel_size=kernel_size, forget_bias=forget_bias)
-            for c in channels
-        )
+        self.encoder = nn.ModuleList(recurrent_cell(c, c, kernel_size, forget_bias) for c in channels)
         top_down = list(reversed(channels))
-        self.forecaster = nn.ModuleList(
-            ConvLSTMCell(in_channels=c, hidden=c, kernel_size=kernel_size, forget_bias=forget_bias)
-            for c in top_down
-        )
+        self.forecaster = nn.ModuleList(recurrent_cell(c, c, kernel_size, forget_bias) for c in top_down)
         out_widths = [*top_down[1:], top_down[-1]]
         self.up = nn.ModuleList(
             nn.ConvTranspose2d(a, b, 4, stride=2, padding=1)
@@ -135,13 +134,12 @@ class ConvLSTM(nn.Module):
         new: list[LSTMState] = []
         h = x
         for down, cell, s in zip(self.down, self.encoder, old[: len(self.encoder)], strict=True):
-            h, s = cell(F.leaky_relu(down(h), 0.2), s)
-            new.append(s)
+            new.append(cell(F.leaky_relu(down(h), 0.2), s))
+            h = new[-1].h
         deepest = h
         for up, cell, s in zip(self.up, self.forecaster, old[len(self.encoder) :], strict=True):
-            h, s = cell(h, s)
-            new.append(s)
-            h = F.leaky_relu(up(h), 0.2)
+            new.append(cell(h, s))
+            h = F.leaky_relu(up(new[-1].h), 0.2)
         if not self.evidential:
             return torch.sigmoid(self.head(h)), new
         previous = x if self.motion is None else GlobalMotion.warp(x, self.motion(deepest))
@@ -154,7 +152,8 @@ class ConvLSTM(nn.Module):
 
 
 @register_model(
-    presets={"quick": {"channels": [16, 32, 32]}, "cpu": {"channels": [16, 32, 32], "head": "evidential"}}
+    presets={"quick": {"channels": [16, 32, 32]}, "cpu": {"channels": [16, 32, 32], "head": "evidential"}},
+    legacy_state=upgrade_legacy_state,
 )
 def convlstm(**overrides: Any) -> ConvLSTM:
     """ConvLSTM encoder–forecaster at its default configuration, with keyword overrides."""

@@ -14,6 +14,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 GATES = 4  # i, f, c̃, o — the channel order of every fused gate tensor in this package
+GATE_ORDER = "i,f,g,o"
+"""The gate order of every saved ConvLSTM cell; checkpoints record it (those without it are older)."""
 
 
 class LSTMState(NamedTuple):
@@ -52,7 +54,12 @@ def lstm_update(
 
 
 class ConvLSTMCell(nn.Module):
-    """ConvLSTM cell whose four gate convolutions run as one conv over [x, h] (optional peepholes)."""
+    """The one ConvLSTM cell of the zoo: the four gate convolutions run as one conv over [x, h], gate rows
+    in the order i, f, c̃, o (``GATES``), with optional peepholes.
+
+    ``forget_bias`` is added to the forget gate's pre-activation at every step (PredNet's cells);
+    ``forget_bias_init`` instead starts the forget gate's learned bias there (ConvLSTM's and CDNA's cells).
+    """
 
     def __init__(
         self,
@@ -62,13 +69,19 @@ class ConvLSTMCell(nn.Module):
         *,
         peephole_size: tuple[int, int] | None = None,
         forget_bias: float = 0.0,
+        forget_bias_init: float | None = None,
     ) -> None:
         super().__init__()
+        if kernel_size % 2 != 1:
+            raise ValueError(f"kernel_size must be odd, got {kernel_size}")
         self.hidden_channels = hidden_channels
         self.forget_bias = forget_bias
         self.gates = nn.Conv2d(
             in_channels + hidden_channels, GATES * hidden_channels, kernel_size, padding=kernel_size // 2
         )
+        if forget_bias_init is not None:
+            with torch.no_grad():
+                self.gates.bias[hidden_channels : 2 * hidden_channels].fill_(forget_bias_init)
         self.peepholes = None if peephole_size is None else Peepholes(hidden_channels, peephole_size)
 
     def zero_state(self, batch: int, height: int, width: int, *, like: Tensor) -> LSTMState:
@@ -76,10 +89,11 @@ class ConvLSTMCell(nn.Module):
         zeros = like.new_zeros(batch, self.hidden_channels, height, width)
         return LSTMState(zeros, zeros)
 
-    def forward(self, x: Tensor, state: tuple[Tensor, Tensor]) -> LSTMState:
-        """One step: (x_t, (h_{t-1}, c_{t-1})) → (h_t, c_t)."""
-        h, c = state
-        return lstm_update(self.gates(torch.cat([x, h], dim=1)), c, self.peepholes, self.forget_bias)
+    def forward(self, x: Tensor, state: tuple[Tensor, Tensor] | None) -> LSTMState:
+        """One step: (x_t, (h_{t-1}, c_{t-1})) → (h_t, c_t); ``state`` None is the all-zero state."""
+        h, c = state if state is not None else self.zero_state(x.shape[0], *x.shape[2:], like=x)
+        pre = self.gates(torch.cat([x, h.to(x.dtype)], dim=1))
+        return lstm_update(pre, c, self.peepholes, self.forget_bias)
 
 
 def relative_index(length: int, device: torch.device | None = None) -> Tensor:

@@ -16,6 +16,7 @@ import torch.nn as nn
 
 import models
 from gridgen.errors import DataError, UsageError
+from models.layers import GATE_ORDER
 
 
 class CheckpointError(DataError):
@@ -47,12 +48,12 @@ def save_weights(weights: dict[str, torch.Tensor], name: str, kwargs: dict[str, 
     """Weights as safetensors (name and build arguments in its metadata), plus ``model.json`` beside it."""
     from safetensors.torch import save_file
 
-    meta = {"model_name": name, "model_kwargs": json.dumps(kwargs)}
+    meta = {"model_name": name, "model_kwargs": json.dumps(kwargs), "gate_order": GATE_ORDER}
     tmp = path.with_name(f".{path.name}.tmp")
     save_file({k: v.contiguous() for k, v in weights.items()}, str(tmp), metadata=meta)
     os.replace(tmp, path)
     (path.parent / "model.json").write_text(
-        json.dumps({"model_name": name, "model_kwargs": kwargs}, indent=2) + "\n"
+        json.dumps({"model_name": name, "model_kwargs": kwargs, "gate_order": GATE_ORDER}, indent=2) + "\n"
     )
 
 
@@ -81,7 +82,7 @@ def load_trained(
         )
     try:
         model = models.build(name, **kwargs)
-        model.load_state_dict(weights)
+        model.load_state_dict(current_layout(name, weights, info))
     except (TypeError, ValueError, RuntimeError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise CheckpointError(f"{path}: its weights do not fit model {name!r} ({first})") from None
@@ -121,7 +122,36 @@ def _read_safetensors(path: Path, map_location: str | torch.device) -> tuple[dic
         kwargs = json.loads(meta.get("model_kwargs", "{}"))
     except json.JSONDecodeError as exc:
         raise CheckpointError(f"{path}: model_kwargs in its metadata is not JSON ({exc})") from None
-    return {"model_name": meta["model_name"], "model_kwargs": kwargs}, weights
+    info = {"model_name": meta["model_name"], "model_kwargs": kwargs}
+    return info | ({"gate_order": meta["gate_order"]} if "gate_order" in meta else {}), weights
+
+
+def current_layout(name: str, weights: dict[str, torch.Tensor], info: dict[str, Any]) -> dict[str, Any]:
+    """``weights`` of model ``name`` in today's layout: a checkpoint written before the ConvLSTM cells were
+    merged (no ``gate_order`` recorded) of a model whose layout changed has its gate rows reordered."""
+    legacy = models.info(name).legacy_state
+    return legacy(weights) if legacy is not None and info.get("gate_order") != GATE_ORDER else weights
+
+
+def current_optimizer_layout(
+    model: nn.Module, optimizer: dict[str, Any], info: dict[str, Any], name: str
+) -> dict[str, Any]:
+    """An Adam state dict of ``model`` in today's layout: for a pre-merge checkpoint (see
+    :func:`current_layout`) the per-parameter moments of the gate convolutions are reordered like the
+    weights, so a resumed run goes on exactly as it would have."""
+    legacy = models.info(name).legacy_state
+    if legacy is None or info.get("gate_order") == GATE_ORDER:
+        return optimizer
+    names = [n for n, _ in model.named_parameters()]
+    ids = [i for group in optimizer["param_groups"] for i in group["params"]]
+    state = {}
+    for index, moments in optimizer["state"].items():
+        key = names[ids.index(index)]
+        state[index] = {
+            k: next(iter(legacy({key: v}).values())) if torch.is_tensor(v) and v.ndim else v
+            for k, v in moments.items()
+        }
+    return {**optimizer, "state": state}
 
 
 def resolve_device(device: str) -> torch.device:

@@ -73,7 +73,15 @@ from torch.utils.data import DataLoader
 
 import models
 from gridgen.errors import GridgenError
-from pipelines.checkpoint import read_checkpoint, save_atomic, save_weights, unwrap
+from models.layers import GATE_ORDER
+from pipelines.checkpoint import (
+    current_layout,
+    current_optimizer_layout,
+    read_checkpoint,
+    save_atomic,
+    save_weights,
+    unwrap,
+)
 from pipelines.config import STAGES, TrainConfig, TrainConfigError, make_split
 from pipelines.data import GridSequences, collate_windows
 
@@ -396,14 +404,16 @@ class Trainer:
         optimizer = self._optimizer()
         best = math.inf
         if state is not None:
-            self.model.load_state_dict(state["model"])
-            optimizer.load_state_dict(state["optimizer"])
+            self.model.load_state_dict(current_layout(c.model, state["model"], state))
+            optimizer.load_state_dict(
+                current_optimizer_layout(self.model, state["optimizer"], state, c.model)
+            )
             best = state["best_val"]
         elif si > 0 and STAGES[si - 1] in c.stages:
             previous = torch.load(
                 self.ckpt_dir / f"best_{STAGES[si - 1]}.pt", map_location="cpu", weights_only=False
             )
-            self.model.load_state_dict(previous["model"])
+            self.model.load_state_dict(current_layout(c.model, previous["model"], previous))
         n_samples = c.iterations * c.batch_size * rt.world
         for epoch in range(start_epoch, c.epochs):
             order = epoch_order(c.seed, si, epoch, len(self.train_set), n_samples)
@@ -513,6 +523,7 @@ class Trainer:
                 "model": self.model.state_dict(),
                 "model_name": self.config.model,
                 "model_kwargs": self.model_kwargs,
+                "gate_order": GATE_ORDER,
                 "optimizer": optimizer.state_dict(),
                 "scheduler": {"stage": stage, "epoch": epoch, "lr": optimizer.param_groups[0]["lr"]},
                 "rng": rngs,
@@ -540,11 +551,11 @@ class Trainer:
             best = torch.load(
                 self.ckpt_dir / f"best_{self.config.stages[-1]}.pt", map_location="cpu", weights_only=False
             )
+            weights = current_layout(best["model_name"], best["model"], best)  # a pre-merge best, upgraded
             kept = {k: v for k, v in best.items() if k not in ("optimizer", "rng")}
+            kept |= {"model": weights, "gate_order": GATE_ORDER}
             save_atomic({**kept, "train_seconds": self.train_seconds}, self.run / "best.pt")
-            save_weights(
-                best["model"], best["model_name"], best["model_kwargs"], self.run / "model.safetensors"
-            )
+            save_weights(weights, best["model_name"], best["model_kwargs"], self.run / "model.safetensors")
             if self.log:
                 self.log.close()
         if self.rt.distributed:
