@@ -80,14 +80,28 @@ def main(
     warnings.simplefilter("ignore", RuntimeWarning)
 
 
-def _parse_sets(values: list[str] | None) -> dict[str, str]:
-    overrides = {}
+def _key_values(values: list[str] | None, option: str, form: str) -> list[tuple[str, str]]:
+    """Repeated ``KEY=VALUE`` options as (key, value) pairs; a usage error names one without ``=``."""
+    pairs = []
     for item in values or []:
         key, sep, value = item.partition("=")
         if not sep:
-            raise UsageError(f"--set {item!r}: expected section.field=value")
-        overrides[key.strip()] = value.strip()
-    return overrides
+            raise UsageError(f"{option} {item!r}: expected {form}")
+        pairs.append((key.strip(), value.strip()))
+    return pairs
+
+
+def _parse_sets(values: list[str] | None) -> dict[str, str]:
+    return dict(_key_values(values, "--set", "section.field=value"))
+
+
+def _icp_settings(values: list[str] | None) -> tuple[tuple[str, str], ...]:
+    """``--icp KEY=VALUE`` options as SourceOptions.icp pairs, checked against IcpSettings at once."""
+    from gridgen.icp import IcpSettings
+
+    pairs = tuple(_key_values(values, "--icp", "KEY=VALUE"))
+    IcpSettings.from_settings(dict(pairs))
+    return pairs
 
 
 def _config(config_file: Path | None, sets: list[str] | None, preset: str | None = None) -> GridConfig:
@@ -201,6 +215,15 @@ def convert(
         Path | None,
         typer.Option(help="KITTI-format pose file for PCD/PLY folders.", rich_help_panel="Input"),
     ] = None,
+    icp: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--icp",
+            help="An ICP setting for --poses lidar-odometry, e.g. --icp voxel_m=0.3 (repeatable; see "
+            "gridgen.icp.IcpSettings).",
+            rich_help_panel="Input",
+        ),
+    ] = None,
     on_error: Annotated[
         OnError,
         typer.Option(
@@ -261,6 +284,7 @@ def convert(
             lidars=tuple(lidars or ()),
             returns=returns.value,
             pose_file=pose_file,
+            icp=_icp_settings(icp),
         )
         options = ConvertOptions(
             output=output,

@@ -22,6 +22,7 @@ import numpy as np
 from gridgen.config import GridConfig
 from gridgen.errors import FrameError, GridgenError, ReaderError, ShardError, UsageError
 from gridgen.frame import Frame
+from gridgen.icp import posed_frames
 from gridgen.shards import (
     SHARD_BOX_DTYPE,
     Shard,
@@ -32,7 +33,7 @@ from gridgen.shards import (
     write_manifest,
 )
 from gridgen.sources import find_logs, source_class
-from gridgen.sources.base import LogSource, SourceOptions
+from gridgen.sources.base import LogSource, SourceOptions, refuse_unused_options
 
 ON_ERROR = ("skip", "stop")
 EXECUTORS = ("process", "ray")
@@ -100,6 +101,7 @@ def convert(
     """
     unreadable: list[ReaderError] = []
     logs = find_logs(list(inputs), options.source, options.fmt, errors=unreadable)
+    refuse_unused_options(options.source, {type(log) for log in logs})
     _refuse_name_clashes(logs)
     _make_output(options.output)
     manifest = read_manifest(options.output)
@@ -330,7 +332,7 @@ def convert_log(
 
     builder = GridBuilder(options.config)
     path = shard_path(options.output, log.name)
-    frames: Iterator[Frame] = log.frames(on_error)
+    frames: Iterator[Frame] = posed_frames(log, on_error)
     pose_source = "log" if options.source.poses == "auto" else options.source.poses
     attrs = {
         "pose_source": pose_source,

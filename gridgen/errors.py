@@ -51,6 +51,15 @@ class ShardError(GridgenError):
     """A shard is missing, incomplete or violates the format."""
 
 
+FrameErrorHandler = Callable[[FrameError], None]
+"""What a reader calls with each bad sweep: raise it (``raise_error``) or record it and go on."""
+
+
+def raise_error(error: FrameError) -> None:
+    """The default frame-error policy: stop at the first bad sweep."""
+    raise error
+
+
 def first_line(exc: BaseException) -> str:
     """The first line of an exception's message (a KeyError's without its quotes), else its type's name."""
     text = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)

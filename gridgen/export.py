@@ -257,6 +257,8 @@ def _find_log(shard: Shard, roots: Sequence[str | Path]) -> Any:
             recorded["lidars"] = tuple(recorded["lidars"])
         if recorded.get("pose_file"):
             recorded["pose_file"] = Path(recorded["pose_file"])
+        if recorded.get("icp"):
+            recorded["icp"] = tuple((str(k), str(v)) for k, v in recorded["icp"])
         options = SourceOptions(**recorded)
     except (TypeError, ValueError) as exc:
         raise ExportError(f"{shard.path}: unreadable source_options attribute ({exc})") from None
@@ -419,8 +421,11 @@ def _write(
 
 
 def _sweeps(item: _Input) -> Iterator[Any]:
-    """The source log's sweeps, bad ones skipped (as the conversion skipped them)."""
-    return item.log.frames(on_error=lambda error: None)
+    """The source log's sweeps with the conversion's poses, bad ones skipped (as the conversion skipped
+    them)."""
+    from gridgen.icp import posed_frames
+
+    return posed_frames(item.log, on_error=lambda error: None)
 
 
 def _write_shard(writer: _Writer, item: _Input, progress: Callable[[int], object] | None) -> None:

@@ -189,6 +189,27 @@ def test_convert_lidar_odometry_poses(kitti_copy, tmp_path):
     shard = Shard(find_shards(out)[0])
     assert shard.attrs["pose_source"] == "lidar-odometry"
     assert np.linalg.norm(shard.poses[-1, :3, 3] - shard.poses[0, :3, 3]) > 1.0  # the car moved
+    # --icp reaches the ICP the conversion runs: a voxel too coarse to register changes the poses
+    coarse = tmp_path / "coarse"
+    icp = ["--icp", "voxel_m=4.0", "--icp", "stages=8:5", "--icp", "min_correspondences=100000"]
+    run("convert", drive, "-o", coarse, *SMALL, "--poses", "lidar-odometry", *icp, "-q")
+    assert json.loads(Shard(find_shards(coarse)[0]).attrs["source_options"])["icp"][0] == ["voxel_m", "4.0"]
+    assert not np.allclose(Shard(find_shards(coarse)[0]).poses, shard.poses)
+
+
+def test_convert_refuses_options_that_would_do_nothing(synth_kitti_root, tmp_path):
+    """An ICP setting without ICP, or a format's option for logs of other formats, is refused (exit 2)."""
+    cases = {
+        ("--icp", "voxel_m=0.3"): "--icp settings are only used with --poses lidar-odometry",
+        ("--poses", "lidar-odometry", "--icp", "voxel=0.3"): "--icp voxel: unknown ICP setting",
+        ("--poses", "lidar-odometry", "--icp", "voxel_m"): "--icp 'voxel_m': expected KEY=VALUE",
+        ("--lidar", "TOP"): "--lidar: not used by the formats read here (kitti-raw)",
+        ("--topic", "/points", "--returns", "both"): "--returns, --topic: not used by the formats read here",
+    }
+    for args, message in cases.items():
+        output = run("convert", synth_kitti_root, "-o", tmp_path / "out", *SMALL, *args, code=2).output
+        assert message in output and len(output.strip().splitlines()) == 1, output
+    assert not (tmp_path / "out").exists() or not find_shards(tmp_path / "out")
 
 
 def test_convert_ray_executor(synth_kitti_root, tmp_path):

@@ -339,7 +339,7 @@ def test_grid_cells_is_row_major_in_y() -> None:
 
 def test_missing_sdk_names_the_install_command(converted, tmp_path, monkeypatch) -> None:
     monkeypatch.setitem(sys.modules, "foxglove", None)  # import foxglove now raises ImportError
-    with pytest.raises(ExportError, match=r"pip install 'gridgen\[foxglove\]'"):
+    with pytest.raises(ExportError, match=r"pip install -e '\.\[foxglove\]'"):
         export_mcap(shard_paths(converted)[:1], tmp_path / "x.mcap")
     result = run("export", shard_paths(converted)[0], "--out", tmp_path / "x.mcap", code=1)
     assert result.output.strip().splitlines() == [

@@ -1,4 +1,4 @@
-"""KITTI odometry reader and ICP odometry (gridgen/odometry.py): real sweeps, built logs, corrupt inputs."""
+"""KITTI odometry reader and ICP odometry (gridgen/icp.py): real sweeps, built logs, corrupt inputs."""
 
 from __future__ import annotations
 
@@ -12,11 +12,12 @@ from hypothesis import strategies as st
 from conftest import SHARED_DATA as DATA
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
-from gridgen.odometry import (
+from gridgen.icp import (
     IcpSettings,
     VoxelHash,
     estimate_normals,
     estimate_poses,
+    posed_frames,
     register_numpy,
     voxel_downsample,
 )
@@ -302,7 +303,7 @@ def test_icp_odometry_on_real_sweeps_matches_ground_truth() -> None:
 @pytest.mark.realdata
 def test_lidar_odometry_option_replaces_poses() -> None:
     seq = real_sequence() / "sequences" / "00"
-    frames, _ = collect(KittiOdometrySource(seq, SourceOptions(poses="lidar-odometry")))
+    frames = list(posed_frames(KittiOdometrySource(seq, SourceOptions(poses="lidar-odometry"))))
     assert len(frames) == 6 and np.array_equal(frames[0].sensor_pose, np.eye(4))
     assert 0.5 < frames[5].sensor_pose[0, 3] / 5 < 1.0  # forward motion per sweep
 
@@ -360,7 +361,7 @@ def test_register_numpy_identity_for_identical_scans() -> None:
 
 
 def test_open3d_backend_is_optional() -> None:
-    from gridgen.odometry import have_open3d
+    from gridgen.icp import have_open3d
 
     if have_open3d():
         scan = box_scene(np.random.default_rng(5))

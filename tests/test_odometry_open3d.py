@@ -15,9 +15,9 @@ import pytest
 from typer.testing import CliRunner
 
 from conftest import shared_data
-from gridgen import odometry
+from gridgen import icp
 from gridgen.cli import app
-from gridgen.odometry import IcpSettings, estimate_poses, have_open3d
+from gridgen.icp import IcpSettings, estimate_poses, have_open3d
 from gridgen.shards import Shard
 from gridgen.sources.kitti_odometry import KittiOdometrySource
 
@@ -72,7 +72,7 @@ def test_convert_lidar_odometry_uses_open3d_and_matches_the_numpy_fallback(tmp_p
     require_open3d()
     seq = sequence()
     calls = {"open3d": 0}
-    register = odometry._register_open3d
+    register = icp._register_open3d
 
     def counted(*args, **kwargs):
         calls["open3d"] += 1
@@ -90,7 +90,7 @@ def test_convert_lidar_odometry_uses_open3d_and_matches_the_numpy_fallback(tmp_p
             return s.poses
 
     with monkeypatch.context() as patch:
-        patch.setattr(odometry, "_register_open3d", counted)
+        patch.setattr(icp, "_register_open3d", counted)
         with_open3d = convert(tmp_path / "open3d")
     assert calls["open3d"] == 5  # one registration per sweep after the first, all through open3d
     with monkeypatch.context() as patch:

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from conftest import SHARED_DATA as DATA
 from gridgen.errors import FrameError, ReaderError
+from gridgen.icp import posed_frames
 from gridgen.sources import SourceOptions, find_logs
 from gridgen.sources.pointcloud_folder import (
     PointCloudFolderSource,
@@ -386,7 +387,7 @@ def test_folder_without_poses_gets_lidar_odometry(tmp_path: Path) -> None:
         pts = np.c_[local, np.ones(len(local))].astype(np.float32)
         (folder / f"{k:06d}.pcd").write_bytes(pcd_bytes(pts, "binary", extra_pad=False))
     opts = SourceOptions(poses="lidar-odometry", allow_nominal_time=True)
-    frames = list(PointCloudFolderSource(folder, opts).frames())
+    frames = list(posed_frames(PointCloudFolderSource(folder, opts)))  # the conversion's ICP
     assert len(frames) == 3
     for k, frame in enumerate(frames):
         np.testing.assert_allclose(frame.sensor_pose[:3, 3], [0.7 * k, 0.05 * k, 0.0], atol=0.03)

@@ -11,6 +11,7 @@ import pytest
 
 from conftest import SHARED_DATA as DATA
 from gridgen.errors import FrameError, ReaderError
+from gridgen.icp import posed_frames
 from gridgen.sources import find_logs
 from gridgen.sources.base import SourceOptions
 from gridgen.sources.mcap_file import McapSource
@@ -344,7 +345,7 @@ def test_lidar_odometry_poses_replace_the_logs(tmp_path):
     coarse = LidarModel(elevations_deg=tuple(np.linspace(2.0, -24.9, 16)), azimuth_steps=360)
     frames = list(simulate_drive(3, 6, lidar=coarse))
     path = write_mcap(frames, tmp_path / "log.mcap", include={"/velodyne_points"})  # no poses in the log
-    got = list(McapSource(path, SourceOptions(poses="lidar-odometry")).frames())
+    got = list(posed_frames(McapSource(path, SourceOptions(poses="lidar-odometry"))))
     assert len(got) == 6
     np.testing.assert_array_equal(got[0].sensor_pose, np.eye(4))
     for g, f in zip(got, frames, strict=True):

@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 
-from gridgen.errors import FrameError, UsageError
+from gridgen.errors import FrameError, FrameErrorHandler, UsageError, raise_error
 from gridgen.frame import Frame
 
 POSE_MODES = ("auto", "identity", "lidar-odometry")
@@ -83,6 +83,8 @@ class SourceOptions:
         lidars: Waymo lidar names to merge (all five when empty).
         returns: Waymo range-image returns: ``first`` or ``both``.
         pose_file: KITTI-format pose file for point-cloud folders (PCD/PLY).
+        icp: ``gridgen.icp.IcpSettings`` fields for ``poses="lidar-odometry"`` (``--icp KEY=VALUE``); an
+            ICP setting with any other pose mode is refused, since it would do nothing.
     """
 
     poses: str = "auto"
@@ -94,8 +96,11 @@ class SourceOptions:
     lidars: tuple[str, ...] = ()
     returns: str = "first"
     pose_file: Path | None = None
+    icp: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self) -> None:
+        if self.icp and self.poses != "lidar-odometry":
+            raise UsageError("--icp settings are only used with --poses lidar-odometry")
         if self.poses not in POSE_MODES:
             raise UsageError(f"poses must be one of {POSE_MODES}, got {self.poses!r}")
         if self.returns not in ("first", "both"):
@@ -104,13 +109,34 @@ class SourceOptions:
             raise UsageError("nominal_rate_hz must be > 0")
 
 
-FrameErrorHandler = Callable[[FrameError], None]
-"""What a reader calls with each bad sweep: raise it (``raise_error``) or record it and go on."""
+OPTION_FLAGS = {
+    "nominal_rate_hz": "--nominal-rate",
+    "allow_nominal_time": "--nominal-rate",
+    "pointcloud_topic": "--topic",
+    "odometry_topic": "--odometry-topic",
+    "fixed_frame": "--fixed-frame",
+    "lidars": "--lidar",
+    "returns": "--returns",
+    "pose_file": "--pose-file",
+}
+"""The command-line flag of each format-specific reader option."""
 
 
-def raise_error(error: FrameError) -> None:
-    """The default frame-error policy: stop at the first bad sweep."""
-    raise error
+def refuse_unused_options(options: SourceOptions, readers: Iterable[type[LogSource]]) -> None:
+    """A usage error naming each format-specific option that was set but that none of ``readers`` reads
+    (e.g. ``--lidar`` for KITTI drives): an option that silently does nothing is refused."""
+    readers = list(readers)
+    if not readers:
+        return
+    default = SourceOptions()
+    used = {name for cls in readers for name in cls.uses_options}
+    unused = sorted(
+        {flag for name, flag in OPTION_FLAGS.items() if getattr(options, name) != getattr(default, name)}
+        - {OPTION_FLAGS[name] for name in used}
+    )
+    if unused:
+        formats = ", ".join(sorted({cls.format for cls in readers}))
+        raise UsageError(f"{', '.join(unused)}: not used by the formats read here ({formats})")
 
 
 class LogSource(ABC):
@@ -123,6 +149,8 @@ class LogSource(ABC):
     """
 
     format: ClassVar[str] = ""
+    uses_options: ClassVar[tuple[str, ...]] = ()
+    """The ``SourceOptions`` fields this reader reads (besides ``poses`` and ``icp``, which every log has)."""
 
     def __init__(self, path: Path, options: SourceOptions | None = None) -> None:
         self.path = Path(path)
@@ -156,15 +184,11 @@ class LogSource(ABC):
         ...
 
     def frames(self, on_error: FrameErrorHandler = raise_error) -> Iterator[Frame]:
-        """Sweeps in time order; with ``poses="lidar-odometry"`` their poses are estimated by ICP."""
-        frames = self.read_frames(on_error)
-        if self.options.poses == "lidar-odometry":
-            from gridgen.odometry import estimate_poses
+        """Sweeps in time order, each checked (time, pose). The poses are the log's own: with
+        ``poses="lidar-odometry"`` the conversion estimates them by ICP (``gridgen.icp.posed_frames``)."""
+        return self.checked(self.read_frames(on_error), on_error)
 
-            frames = estimate_poses(frames, on_error=on_error)
-        return self._checked(frames, on_error)
-
-    def _checked(self, frames: Iterator[Frame], on_error: FrameErrorHandler) -> Iterator[Frame]:
+    def checked(self, frames: Iterator[Frame], on_error: FrameErrorHandler) -> Iterator[Frame]:
         """Every reader's sweeps pass one value check: time in int64 ns, a usable pose (else a FrameError)."""
         for frame in frames:
             where = frame.source or self.path

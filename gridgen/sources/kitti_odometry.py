@@ -104,6 +104,8 @@ def read_times(path: Path) -> list[float | str]:
 class KittiOdometrySource(LogSource):
     """One KITTI odometry sequence folder (``sequences/NN``)."""
 
+    uses_options = ("nominal_rate_hz", "allow_nominal_time", "pose_file")
+
     format = "kitti-odometry"
 
     @classmethod

@@ -118,6 +118,8 @@ def read_oxts_fields(path: Path, index: int) -> np.ndarray:
 class KittiRawDrive(LogSource):
     """One KITTI raw synced drive."""
 
+    uses_options = ("nominal_rate_hz", "allow_nominal_time")
+
     format = "kitti-raw"
 
     def __init__(self, path: Path, options=None) -> None:

@@ -402,6 +402,8 @@ def stem_time_ns(stem: str) -> int | None:
 class PointCloudFolderSource(LogSource):
     """One folder of PCD/PLY sweeps."""
 
+    uses_options = ("nominal_rate_hz", "allow_nominal_time", "pose_file")
+
     format = "pointcloud-folder"
 
     @classmethod

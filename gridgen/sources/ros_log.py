@@ -194,6 +194,8 @@ def _any_time(tf: TfBuffer, *frames: str) -> int:
 class RosLogSource(LogSource):
     """A log of ROS messages (bag, rosbag2 folder, MCAP file): subclasses only open a :class:`MessageLog`."""
 
+    uses_options = ("pointcloud_topic", "odometry_topic", "fixed_frame")
+
     _count: int | None = None
 
     @abstractmethod
@@ -212,7 +214,7 @@ class RosLogSource(LogSource):
     def read_frames(self, on_error: FrameErrorHandler = raise_error) -> Iterator[Frame]:
         """Sweeps of the PointCloud2 topic in log order, each with its pose in the fixed frame.
 
-        With ``poses="lidar-odometry"`` :meth:`frames` replaces the poses by an ICP estimate.
+        With ``poses="lidar-odometry"`` the conversion replaces the poses by an ICP estimate (gridgen.icp).
         """
         sweeps = self._sweeps(on_error)
         return sweeps

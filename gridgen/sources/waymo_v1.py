@@ -404,6 +404,8 @@ def parse_frame(data: bytes, lasers: set[int] | None = None, second_return: bool
 class WaymoV1Source(LogSource):
     """One Waymo v1 segment: a ``.tfrecord`` file of ``Frame`` records."""
 
+    uses_options = ("lidars", "returns")
+
     format = "waymo-v1"
 
     @classmethod

@@ -285,6 +285,8 @@ def _fixed_list_matrix(table: pa.Table, name: str, size: int, path: Path) -> np.
 class WaymoV2Source(LogSource):
     """One Waymo v2 segment; ``path`` is its ``lidar/<segment>.parquet``."""
 
+    uses_options = ("lidars", "returns")
+
     format = "waymo-v2"
 
     @classmethod

@@ -1,4 +1,5 @@
-"""LiDAR odometry: sensor poses estimated by scan-to-scan ICP, for logs that record none.
+"""ICP: sensor poses estimated by scan-to-scan registration (``--poses lidar-odometry``), for logs that record
+none. The conversion (and the export of a log's sweeps) applies it through :func:`posed_frames`.
 
 ``estimate_poses(frames)`` registers each sweep onto the previous one (point-to-plane ICP, coarse to
 fine, seeded with a constant-velocity guess) and chains the relative motions, so that the first
@@ -15,9 +16,9 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from gridgen.errors import FrameError
+from gridgen.errors import FrameError, FrameErrorHandler, UsageError, raise_error
 from gridgen.frame import Frame
-from gridgen.sources.base import FrameErrorHandler, raise_error
+from gridgen.sources.base import LogSource
 
 _KEY_OFFSET = 1 << 20  # cell indices in [-2^20, 2^20) pack into one int64
 _KEY_BASE = 1 << 21
@@ -49,9 +50,30 @@ class IcpSettings:
 
     def __post_init__(self) -> None:
         if self.backend not in ("auto", "open3d", "numpy"):
-            raise ValueError(f"backend must be auto, open3d or numpy, got {self.backend!r}")
+            raise UsageError(f"backend must be auto, open3d or numpy, got {self.backend!r}")
         if self.voxel_m <= 0 or self.normal_radius_m <= 0 or not self.stages:
-            raise ValueError("voxel_m and normal_radius_m must be > 0 and stages non-empty")
+            raise UsageError("voxel_m and normal_radius_m must be > 0 and stages non-empty")
+
+    @classmethod
+    def from_settings(cls, settings: dict[str, object]) -> IcpSettings:
+        """The defaults with ``settings`` (``SourceOptions.icp``, ``--icp KEY=VALUE``) applied, each value
+        coerced like a configuration value; an unknown key is a usage error naming the known ones."""
+        from gridgen.config import coerce_value
+
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        updates: dict[str, object] = {}
+        for key, value in settings.items():
+            if key not in known:
+                raise UsageError(f"--icp {key}: unknown ICP setting (known: {', '.join(known)})")
+            if key == "stages":
+                pairs = value if not isinstance(value, str) else [p.split(":") for p in value.split(",")]
+                try:
+                    updates[key] = tuple((float(d), int(n)) for d, n in pairs)  # type: ignore[union-attr]
+                except (TypeError, ValueError):
+                    raise UsageError(f"--icp stages: expected DIST:ITERATIONS,..., got {value!r}") from None
+            else:
+                updates[key] = coerce_value(f"--icp {key}", value, getattr(cls(), key), UsageError)
+        return cls(**updates)  # type: ignore[arg-type]
 
 
 def have_open3d() -> bool:
@@ -69,8 +91,8 @@ def estimate_poses(
     """The same frames with ``sensor_pose`` replaced by ICP odometry (first sweep = world origin).
 
     A sweep that cannot be registered (too few correspondences) goes to ``on_error`` and is
-    dropped; the next sweep is then registered against the last good one. Readers apply it through
-    :meth:`gridgen.sources.base.LogSource.frames` when ``poses="lidar-odometry"``.
+    dropped; the next sweep is then registered against the last good one. The conversion applies it
+    through :func:`posed_frames` when ``poses="lidar-odometry"``.
     """
     return _estimate(frames, settings or IcpSettings(), on_error)
 
@@ -382,3 +404,12 @@ def _register_open3d(
         transform = np.asarray(result.transformation)
     matched = len(result.correspondence_set) if result is not None else 0
     return transform, matched
+
+
+def posed_frames(log: LogSource, on_error: FrameErrorHandler = raise_error) -> Iterator[Frame]:
+    """A log's checked sweeps with the poses the conversion uses: the log's own, or with
+    ``poses="lidar-odometry"`` an ICP estimate under the log's ``icp`` settings (checked after it)."""
+    if log.options.poses != "lidar-odometry":
+        return log.frames(on_error)
+    settings = IcpSettings.from_settings(dict(log.options.icp))
+    return log.checked(estimate_poses(log.read_frames(on_error), settings, on_error), on_error)
