@@ -15,7 +15,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 import waymo_fixtures as wf  # noqa: E402
 
-from gridgen.sources.waymo_v2 import LaserCalibration, range_image_to_points  # noqa: E402
+from gridgen.sources.waymo_geometry import LaserCalibration, range_image_to_points  # noqa: E402
 
 
 def numpy_points(image: np.ndarray, calib: LaserCalibration, out_from_vehicle: np.ndarray) -> np.ndarray:

@@ -22,7 +22,8 @@ from gridgen.icp import (
     voxel_downsample,
 )
 from gridgen.sources import SourceOptions, find_logs
-from gridgen.sources.kitti_odometry import KittiOdometrySource, parse_pose_line, velodyne_poses
+from gridgen.sources.kitti_odometry import KittiOdometrySource, velodyne_poses
+from gridgen.sources.kitti_text import parse_pose_line
 
 KITTI_ODOM = DATA / "kitti_odometry_00"
 TR = np.array(

@@ -11,21 +11,14 @@ import pytest
 
 from conftest import SHARED_DATA as DATA
 from gridgen.errors import FrameError, ReaderError
+from gridgen.geometry import invert, matrix_to_quaternion, quaternion_to_matrix, transform_matrix
 from gridgen.icp import posed_frames
 from gridgen.sources import find_logs
 from gridgen.sources.base import SourceOptions
 from gridgen.sources.mcap_file import McapSource
 from gridgen.sources.ros_log import Topic, select_pointcloud_topic
 from gridgen.sources.rosbag import Rosbag1Source, Rosbag2Source
-from gridgen.sources.tf import (
-    TfBuffer,
-    TfError,
-    TfExtrapolationError,
-    invert,
-    matrix_to_quaternion,
-    quaternion_to_matrix,
-    transform_matrix,
-)
+from gridgen.sources.tf import TfBuffer, TfError, TfExtrapolationError
 from gridgen.synth.mcap_writer import synthesize_mcap, write_mcap
 from gridgen.synth.ros_messages import XYZIRT_DTYPE
 from gridgen.synth.rosbag_writer import synthesize_rosbag1, write_rosbag1, write_rosbag2

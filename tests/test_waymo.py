@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from conftest import SHARED_DATA as DATA
 from gridgen.errors import FrameError, ReaderError
 from gridgen.sources import SourceOptions, find_logs
+from gridgen.sources.waymo_geometry import LaserCalibration, pose_matrices, range_image_to_points
 from gridgen.sources.waymo_v1 import (
     Message,
     WaymoV1Source,
@@ -29,14 +30,7 @@ from gridgen.sources.waymo_v1 import (
     parse_frame,
     write_record,
 )
-from gridgen.sources.waymo_v2 import (
-    LaserCalibration,
-    WaymoV2Source,
-    pose_matrices,
-    range_image_to_points,
-    read_lidar_calibration,
-    read_vehicle_poses,
-)
+from gridgen.sources.waymo_v2 import WaymoV2Source, read_lidar_calibration, read_vehicle_poses
 
 REAL_POSE_DIR = DATA / "waymo" / "v2" / "vehicle_pose"
 REAL_V1 = DATA / "waymo" / "v1" / "val.tfrecord"

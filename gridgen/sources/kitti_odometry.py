@@ -23,37 +23,8 @@ from gridgen.sources.base import (
     raise_error,
     rigid_transform_problem,
 )
+from gridgen.sources.kitti_text import parse_pose_line, read_pose_file, read_times
 from gridgen.sources.points import read_velodyne_bin
-
-
-def parse_pose_line(line: str) -> np.ndarray:
-    """A 4×4 pose from one KITTI pose line (12 numbers, a row-major 3×4 matrix); ValueError if malformed."""
-    fields = line.split()
-    if len(fields) != 12:
-        raise ValueError(f"expected 12 numbers, found {len(fields)}")
-    values = np.array([float(v) for v in fields], dtype=np.float64)
-    if not np.isfinite(values).all():
-        raise ValueError("non-finite value")
-    pose = np.eye(4)
-    pose[:3, :4] = values.reshape(3, 4)
-    return pose
-
-
-def read_pose_file(path: Path) -> list[np.ndarray | str]:
-    """Each line of a KITTI-format pose file: its 4×4 pose, or the problem with that line as a string."""
-    try:
-        lines = Path(path).read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ReaderError(path, f"cannot read pose file: {exc}") from None
-    while lines and not lines[-1].strip():
-        lines.pop()
-    out: list[np.ndarray | str] = []
-    for number, line in enumerate(lines, start=1):
-        try:
-            out.append(parse_pose_line(line))
-        except ValueError as exc:
-            out.append(f"bad pose on line {number} of {path}: {exc}")
-    return out
 
 
 def read_calib_tr(path: Path) -> np.ndarray:
@@ -79,25 +50,6 @@ def read_calib_tr(path: Path) -> np.ndarray:
 def velodyne_poses(camera_poses: np.ndarray, tr: np.ndarray) -> np.ndarray:
     """Camera-0 poses (K, 4, 4) to velodyne poses in the first velodyne frame: ``inv(Tr) · P · Tr``."""
     return np.linalg.inv(tr) @ camera_poses @ tr
-
-
-def read_times(path: Path) -> list[float | str]:
-    """Each line of a ``times.txt``: seconds as a float, or the problem with that line as a string."""
-    try:
-        lines = Path(path).read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ReaderError(path, f"cannot read timestamps: {exc}") from None
-    while lines and not lines[-1].strip():
-        lines.pop()
-    out: list[float | str] = []
-    for number, line in enumerate(lines, start=1):
-        try:
-            value = float(line.strip())
-        except ValueError:
-            out.append(f"bad timestamp {line.strip()!r} on line {number} of {path}")
-            continue
-        out.append(value if np.isfinite(value) else f"non-finite timestamp on line {number} of {path}")
-    return out
 
 
 @register_source

@@ -26,10 +26,10 @@ from gridgen.sources.base import (
     raise_error,
     rigid_transform_problem,
 )
+from gridgen.sources.kitti_text import EARTH_RADIUS_M
 from gridgen.sources.kitti_tracklets import Tracklet, read_tracklets
 from gridgen.sources.points import read_velodyne_bin
 
-EARTH_RADIUS_M = 6378137.0
 N_OXTS_FIELDS = 30
 
 

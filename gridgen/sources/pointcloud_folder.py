@@ -22,7 +22,7 @@ from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
 from gridgen.sources import register_source
 from gridgen.sources.base import FrameErrorHandler, LogSource, check_time_ns, identity_with_file, raise_error
-from gridgen.sources.kitti_odometry import read_pose_file, read_times
+from gridgen.sources.kitti_text import read_pose_file, read_times
 from gridgen.sources.points import INTENSITY_NAMES, check_regular_file, finite_points
 
 SUFFIXES = (".pcd", ".ply")

@@ -21,17 +21,10 @@ import numpy as np
 
 from gridgen.errors import FrameError, GridgenError, ReaderError
 from gridgen.frame import Frame, empty_boxes
+from gridgen.geometry import invert
 from gridgen.sources import register_source
+from gridgen.sources import waymo_geometry as waymo
 from gridgen.sources.base import FrameErrorHandler, LogSource, check_time_ns, raise_error
-from gridgen.sources.tf import invert
-from gridgen.sources.waymo_v2 import (
-    LASER_IDS,
-    LASER_NAMES,
-    TOP,
-    LaserCalibration,
-    boxes_to_sensor,
-    range_image_to_points,
-)
 
 # ---------------------------------------------------------------------------------------------- CRC32C
 
@@ -299,7 +292,7 @@ class WaymoFrameRecord:
     context_name: str
     timestamp_micros: int
     pose: np.ndarray
-    calibrations: dict[int, LaserCalibration] = field(default_factory=dict)
+    calibrations: dict[int, waymo.LaserCalibration] = field(default_factory=dict)
     range_images: dict[int, tuple[np.ndarray | None, np.ndarray | None]] = field(default_factory=dict)
     pixel_poses: dict[int, np.ndarray] = field(default_factory=dict)
     labels: tuple = ()
@@ -314,9 +307,9 @@ def _transform(message: Message | None, what: str) -> np.ndarray:
     return values.reshape(4, 4)
 
 
-def _calibration(message: Message) -> tuple[int, LaserCalibration]:
+def _calibration(message: Message) -> tuple[int, waymo.LaserCalibration]:
     inclinations = message.doubles(2)
-    return message.int(1), LaserCalibration(
+    return message.int(1), waymo.LaserCalibration(
         extrinsic=_transform(message.message(5), "laser extrinsic"),
         inclination_min=message.double(3),
         inclination_max=message.double(4),
@@ -442,11 +435,13 @@ class WaymoV1Source(LogSource):
     def wanted_lasers(self) -> set[int]:
         """Laser name numbers to merge (``options.lidars``; all five when empty)."""
         if not self.options.lidars:
-            return set(LASER_NAMES)
-        unknown = [n for n in self.options.lidars if n.upper() not in LASER_IDS]
+            return set(waymo.LASER_NAMES)
+        unknown = [n for n in self.options.lidars if n.upper() not in waymo.LASER_IDS]
         if unknown:
-            raise ReaderError(self.path, f"unknown Waymo lidar(s) {unknown}; known: {', '.join(LASER_IDS)}")
-        return {LASER_IDS[n.upper()] for n in self.options.lidars}
+            raise ReaderError(
+                self.path, f"unknown Waymo lidar(s) {unknown}; known: {', '.join(waymo.LASER_IDS)}"
+            )
+        return {waymo.LASER_IDS[n.upper()] for n in self.options.lidars}
 
     def read_frames(self, on_error: FrameErrorHandler = raise_error) -> Iterator[Frame]:
         """Sweeps in file order (which is time order); corrupt records go to ``on_error``."""
@@ -476,21 +471,23 @@ class WaymoV1Source(LogSource):
             yield frame
 
     def _to_frame(self, record: WaymoFrameRecord, index: int) -> Frame:
-        top = record.calibrations.get(TOP)
+        top = record.calibrations.get(waymo.TOP)
         vehicle_from_sensor = top.extrinsic if top is not None else np.eye(4)
         sensor_from_vehicle = invert(vehicle_from_sensor)
         parts = []
         for number, images in record.range_images.items():
             if number not in record.calibrations:
                 raise FrameError(
-                    self.path, f"no calibration for lidar {LASER_NAMES.get(number, number)}", frame=index
+                    self.path,
+                    f"no calibration for lidar {waymo.LASER_NAMES.get(number, number)}",
+                    frame=index,
                 )
             for image in images:
                 if image is None:
                     continue
                 try:
                     parts.append(
-                        range_image_to_points(
+                        waymo.range_image_to_points(
                             image,
                             record.calibrations[number],
                             sensor_from_vehicle,
@@ -500,7 +497,7 @@ class WaymoV1Source(LogSource):
                     )
                 except ValueError as exc:
                     raise FrameError(
-                        self.path, f"lidar {LASER_NAMES.get(number, number)}: {exc}", frame=index
+                        self.path, f"lidar {waymo.LASER_NAMES.get(number, number)}: {exc}", frame=index
                     ) from None
         points = np.concatenate(parts) if parts else np.zeros((0, 4), np.float32)
         if len(points) == 0:
@@ -512,7 +509,7 @@ class WaymoV1Source(LogSource):
             raise FrameError(self.path, f"all {len(points)} points are NaN/Inf", frame=index)
         pose = np.eye(4) if self.options.poses != "auto" else record.pose @ vehicle_from_sensor
         boxes = (
-            boxes_to_sensor(*record.labels, sensor_from_vehicle=sensor_from_vehicle)
+            waymo.boxes_to_sensor(*record.labels, sensor_from_vehicle=sensor_from_vehicle)
             if record.labels[5]
             else empty_boxes()
         )

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from gridgen.frame import BOX_DTYPE, is_moving
-from gridgen.sources.kitti_raw import EARTH_RADIUS_M
+from gridgen.sources.kitti_text import EARTH_RADIUS_M
 from gridgen.synth.lidar import Lidar, LidarModel, build_box_grid
 from gridgen.synth.world import SIM_DT, Town, build_town
 

@@ -16,7 +16,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from gridgen.sources.tf import invert, matrix_to_quaternion, quaternion_to_matrix, slerp
+from gridgen.geometry import invert, matrix_to_quaternion, quaternion_to_matrix, slerp
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 TFMESSAGE = "tf2_msgs/msg/TFMessage"
