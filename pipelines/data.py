@@ -235,10 +235,13 @@ def _fresh(shard: Shard) -> Shard:
 
 
 def check_same_grid(shards: Sequence[Shard]) -> None:
-    """Refuse shards whose grid size, resolution or frame mode differ from the first, naming the shard."""
+    """Refuse shards whose grid configuration differs from the first one's, naming the shard and the fields:
+    the geometry (size, resolution, frame mode) and every other setting of the full configuration digest
+    (masses, aging, ground removal, free space), so shards made differently never mix silently."""
     if not shards:
         return
     ref = shards[0]
+    reference = ref.config.to_dict()
     for shard in shards[1:]:
         for key in GRID_KEYS:
             if shard.attrs[key] != ref.attrs[key]:
@@ -246,6 +249,19 @@ def check_same_grid(shards: Sequence[Shard]) -> None:
                     f"{shard.path}: {key} = {shard.attrs[key]!r} differs from {ref.attrs[key]!r} in "
                     f"{ref.path}; a dataset cannot mix grid configurations"
                 )
+        config = shard.config
+        if config.digest() != ref.config.digest():
+            theirs = config.to_dict()
+            differ = [
+                f"{section}.{key} = {value!r} (not {reference[section].get(key)!r})"
+                for section, values in theirs.items()
+                for key, value in values.items()
+                if reference.get(section, {}).get(key) != value
+            ]
+            raise ShardError(
+                f"{shard.path}: {', '.join(differ) or 'its configuration'} differs from {ref.path}; "
+                "a dataset cannot mix grid configurations"
+            )
 
 
 def collate_windows(batch: list[dict[str, Any]]) -> dict[str, Any]:

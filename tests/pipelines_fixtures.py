@@ -70,10 +70,16 @@ def write_shard(
     resolution_m: float = 1.0,
     frame_mode: str = "vehicle",
     seed: int = 0,
+    settings: dict[str, object] | None = None,
 ) -> Path:
-    """Write one synthetic shard with a moving square and its box."""
+    """Write one synthetic shard with a moving square and its box (``settings``: more grid overrides)."""
     config = GridConfig().with_overrides(
-        {"grid.size": size, "grid.resolution_m": resolution_m, "grid.frame_mode": frame_mode}
+        {
+            "grid.size": size,
+            "grid.resolution_m": resolution_m,
+            "grid.frame_mode": frame_mode,
+            **(settings or {}),
+        }
     )
     m_o, m_f, boxes = square_sequence(n_frames, size, seed, resolution_m)
     with ShardWriter(path, config, log_name=log_name, source_format="synthetic", source_path="test") as w:

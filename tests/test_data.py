@@ -83,6 +83,23 @@ def test_refuses_mixed_grid_configs(tmp_path, override, key):
     assert str(odd) in str(info.value)
 
 
+@pytest.mark.parametrize(
+    ("setting", "named"),
+    [
+        ({"masses.occupied": 0.9}, "masses.occupied = 0.9 (not 0.95)"),
+        ({"aging.alpha": 0.8}, "aging.alpha = 0.8 (not 0.9)"),
+        ({"ground.method": "band"}, "ground.method = 'band' (not 'mrf')"),
+    ],
+)
+def test_refuses_shards_made_with_other_settings(tmp_path, setting, named):
+    """Same geometry, other masses, aging or ground removal: the full configuration digest differs."""
+    write_shard(tmp_path / "a.h5", "a", 25)
+    odd = write_shard(tmp_path / "b.h5", "b", 25, settings=setting)
+    with pytest.raises(ShardError, match="cannot mix grid configurations") as info:
+        GridSequences(tmp_path)
+    assert str(odd) in str(info.value) and named in str(info.value)
+
+
 def test_boxes_are_relative_to_window(data_dir):
     ds = GridSequences(data_dir, window=20, stride=5, with_boxes=True)
     item = ds[1]
