@@ -167,11 +167,25 @@ class LogSource(ABC):
         """Whether ``path`` itself is one log of this format."""
         ...
 
+    pattern: ClassVar[str] = ""
+    """Glob of the paths that may be logs of this format, for the default :meth:`find`."""
+
     @classmethod
-    @abstractmethod
+    def claims(cls, path: Path) -> bool:
+        """Whether :meth:`find` lists ``path``: by default what :meth:`detect` recognises (a reader may claim
+        more, e.g. every ``.bag``, so that a damaged log fails when opened instead of being skipped)."""
+        return cls.detect(path)
+
+    @classmethod
     def find(cls, root: Path) -> list[Path]:
-        """Every log of this format at or below ``root``, sorted."""
-        ...
+        """Every log of this format at or below ``root``, sorted: ``root`` itself when claimed, else every
+        claimed path below it that matches ``pattern``."""
+        root = Path(root)
+        if cls.claims(root):
+            return [root]
+        if not root.is_dir() or not cls.pattern:
+            return []
+        return sorted(p for p in root.rglob(cls.pattern) if cls.claims(p))
 
     @abstractmethod
     def __len__(self) -> int:

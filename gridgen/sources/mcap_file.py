@@ -286,6 +286,7 @@ class McapSource(RosLogSource):
     """One MCAP file of ROS 2 (CDR) messages."""
 
     format = "mcap"
+    pattern = "*.mcap"
 
     @classmethod
     def detect(cls, path: Path) -> bool:
@@ -297,12 +298,9 @@ class McapSource(RosLogSource):
             return f.read(8) == MCAP_MAGIC
 
     @classmethod
-    def find(cls, root: Path) -> list[Path]:
-        """Every plain MCAP file at or below ``root``."""
-        root = Path(root)
-        if not root.is_dir():
-            return [root] if _claims(root) else []
-        return sorted(p for p in root.rglob("*.mcap") if _claims(p))
+    def claims(cls, path: Path) -> bool:
+        """Every plain MCAP file at or below a root (a damaged one fails when opened)."""
+        return _claims(Path(path))
 
     def open_log(self) -> MessageLog:
         """The file opened with the mcap reader (a file without the MCAP magic is refused, naming it)."""

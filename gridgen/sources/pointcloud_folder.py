@@ -403,6 +403,7 @@ class PointCloudFolderSource(LogSource):
     """One folder of PCD/PLY sweeps."""
 
     uses_options = ("nominal_rate_hz", "allow_nominal_time", "pose_file")
+    pattern = "*"  # every folder below the root, each claimed when it holds clouds
 
     format = "pointcloud-folder"
 
@@ -411,16 +412,6 @@ class PointCloudFolderSource(LogSource):
         """A folder holding at least one ``.pcd`` or ``.ply`` file."""
         path = Path(path)
         return path.is_dir() and any(p.suffix.lower() in SUFFIXES and p.is_file() for p in path.iterdir())
-
-    @classmethod
-    def find(cls, root: Path) -> list[Path]:
-        """The folder itself, or every such folder below it."""
-        root = Path(root)
-        if not root.is_dir():
-            return []
-        if cls.detect(root):
-            return [root]
-        return sorted(p for p in root.rglob("*") if p.is_dir() and cls.detect(p))
 
     @property
     def sweeps(self) -> list[Path]:

@@ -101,6 +101,7 @@ class Rosbag1Source(RosLogSource):
     """One ROS 1 ``.bag`` file."""
 
     format = "rosbag1"
+    pattern = "*.bag"
 
     @classmethod
     def detect(cls, path: Path) -> bool:
@@ -112,12 +113,10 @@ class Rosbag1Source(RosLogSource):
             return f.read(13) == b"#ROSBAG V2.0\n"
 
     @classmethod
-    def find(cls, root: Path) -> list[Path]:
-        """Every ``.bag`` at or below ``root``: one that is no ROS 1 bag fails when opened, never silently."""
-        root = Path(root)
-        if not root.is_dir():
-            return [root] if root.suffix == ".bag" or cls.detect(root) else []
-        return sorted(p for p in root.rglob("*.bag") if not p.is_dir())
+    def claims(cls, path: Path) -> bool:
+        """Every ``.bag`` at or below a root: one that is no ROS 1 bag fails when opened, never silently."""
+        path = Path(path)
+        return not path.is_dir() and (path.suffix == ".bag" or cls.detect(path))
 
     def open_log(self) -> MessageLog:
         """The bag opened with rosbags (a file without the ROS bag magic is refused, naming it)."""

@@ -398,6 +398,7 @@ class WaymoV1Source(LogSource):
     """One Waymo v1 segment: a ``.tfrecord`` file of ``Frame`` records."""
 
     uses_options = ("lidars", "returns")
+    pattern = "*.tfrecord*"
 
     format = "waymo-v1"
 
@@ -413,16 +414,6 @@ class WaymoV1Source(LogSource):
         except OSError:
             return False
         return len(header) == 12 and masked_crc32c(header[:8]) == struct.unpack("<I", header[8:])[0]
-
-    @classmethod
-    def find(cls, root: Path) -> list[Path]:
-        """The file itself, or every TFRecord segment below a folder."""
-        root = Path(root)
-        if root.is_file():
-            return [root] if cls.detect(root) else []
-        if not root.is_dir():
-            return []
-        return sorted(p for p in root.rglob("*.tfrecord*") if cls.detect(p))
 
     @property
     def name(self) -> str:
