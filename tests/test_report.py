@@ -53,13 +53,31 @@ def test_write_metrics_json_and_csv_round_trip(tmp_path: Path) -> None:
     assert empty["mean"] == "" and empty["n"] == "0"
 
 
-def test_plot_horizon_writes_a_png(tmp_path: Path) -> None:
-    metrics = fake_metrics(models=("TAAConvLSTM", "SAAConvLSTM", "PredNet", "PredRNN++", "other"))
+def test_plot_horizon_writes_a_png(tmp_path: Path, monkeypatch) -> None:
+    from matplotlib.figure import Figure
+
+    saved: list[Figure] = []
+    original = Figure.savefig
+
+    def keep(self, *args, **kwargs):
+        saved.append(self)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", keep)
+    models = ("TAAConvLSTM", "SAAConvLSTM", "PredNet", "PredRNN++", "other")
+    metrics = fake_metrics(models=models)
     del metrics["other"]["mobbm"]  # a model without MOBBM still appears in the IS panel
     path = R.plot_horizon(metrics, tmp_path / "plots" / "horizon.png")
     with Image.open(path) as image:
         assert image.format == "PNG"
         assert image.width > 600 and image.height > 600
+    mobbm_panel, is_panel = saved[0].axes
+
+    def curves(ax):  # the models' lines, not the training-horizon marker (an unlabelled "_child" line)
+        return [line.get_label() for line in ax.get_lines() if not line.get_label().startswith("_")]
+
+    assert curves(is_panel) == list(models) and curves(mobbm_panel) == list(models[:-1])
+    assert [t.get_text() for t in saved[0].legends[0].get_texts()] == list(models)  # the legend has all five
 
 
 def test_model_styles_follow_the_paper() -> None:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import torch.nn as nn
 from pipelines_fixtures import TINY, TinyPredictor, one_torch_thread, registered_test_models, write_dataset  # noqa: F401  (autouse fixtures)
 from safetensors.torch import load_file
 
@@ -216,10 +217,10 @@ def test_tensorboard_switch(shards, tmp_path):
 
 
 def test_prednet_variants_fill_in_the_grid_size(shards, tmp_path):
-    for name in ("prednet", "prednet_taa"):
-        if name not in models.names():
-            pytest.skip(f"{name} not registered")
-        kw = "model_kwargs.stack_sizes=[2,4,4,4]"
+    grid_sized = [n for n in models.names() if models.info(n).grid_sized]
+    assert {"prednet", "prednet_taa"} <= set(grid_sized)
+    for name in grid_sized:
+        kw = "model_kwargs.stack_sizes=[2,16,16,16]"  # attention: d_k, d_v = 0.25 × 16, divisible by 4 heads
         run = train(
             tiny(shards, tmp_path / name, f"model={name}", kw, "epochs=1", "iterations=2", "val_windows=1")
         )
@@ -346,17 +347,30 @@ def test_split_modes(shards):
 
 
 def test_bf16_autocast_and_compile_switches(shards, tmp_path, monkeypatch):
-    compiled = []
+    """precision=bf16 runs every loss under CPU bf16 autocast, compile=true trains the compiled module;
+    fp32 without compile does neither."""
+    compiled, seen = [], []
+    real_loss = tr.stage_loss
 
     def fake_compile(model):
         compiled.append(type(model).__name__)
-        return model
+        return _Compiled(model)
+
+    def spy(model, frames, stage, config, error_mode):
+        seen.append((torch.is_autocast_enabled("cpu"), torch.get_autocast_dtype("cpu"), type(model).__name__))
+        return real_loss(model, frames, stage, config, error_mode)
 
     monkeypatch.setattr(torch, "compile", fake_compile)
+    monkeypatch.setattr(tr, "stage_loss", spy)
     run = train(tiny(shards, tmp_path / "run", "precision=bf16", "compile=true", "epochs=1", "device=cpu"))
     assert compiled == ["TinyPredictor"]
     rows = (run / "log.csv").read_text().splitlines()[1:]
     assert len(rows) == 8 and all(math.isfinite(float(r.split(",")[3])) for r in rows)
+    training = [s for s in seen if s[2] == "_Compiled"]  # validation runs the unwrapped module
+    assert len(training) >= 8 and all(on and dtype == torch.bfloat16 for on, dtype, _ in training)
+    seen.clear()
+    train(tiny(shards, tmp_path / "fp32", "precision=fp32", "epochs=1", "device=cpu"))
+    assert seen and not any(on for on, _, _ in seen) and {name for *_, name in seen} == {"TinyPredictor"}
     if not torch.cuda.is_available():
         with pytest.raises(TrainConfigError, match="CUDA is not available"):
             train(tiny(shards, tmp_path / "cuda", "device=cuda"))
@@ -373,3 +387,14 @@ def test_key_value_values_coerce_the_same_for_grid_and_training():
         load_train_config(overrides=["epochs=2.5"])
     with pytest.raises(ConfigError, match="grid.size must be an integer"):
         load_config(overrides={"grid.size": "2.5"})
+
+
+class _Compiled(nn.Module):
+    """What the fake torch.compile returns: the model behind a wrapper the trainer must run (and unwrap)."""
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self._orig_mod = model
+
+    def forward(self, *args, **kwargs):
+        return self._orig_mod(*args, **kwargs)
