@@ -33,7 +33,6 @@ import numpy_reference as ref  # noqa: E402
 
 from gridgen.config import GridConfig  # noqa: E402
 from gridgen.fusion import EvidentialGrid, grid_geometry  # noqa: E402
-from gridgen.ground import mrf_label_cells  # noqa: E402
 from gridgen.measure import (  # noqa: E402
     MeasurementBuilder,
     ego_footprint,
@@ -41,6 +40,7 @@ from gridgen.measure import (  # noqa: E402
     label_cells,
     rasterise_obstacles,
     select_and_bin,
+    select_params,
 )
 from gridgen.raycast import free_space_ray, free_space_reference, to_fixed  # noqa: E402
 
@@ -107,21 +107,19 @@ def numba_stages(points, cfg, repeats):
     mrf = g.method == "mrf"
 
     def select_project():
-        select_and_bin(points, g.max_z_m, g.max_xy_m, e.box_x_min_m, e.box_x_max_m, e.box_half_width_m,
-                       e.min_range_m, t, res, size, g.mrf_cell_m, gr.rings if mrf else 0, not mrf, mrf,
-                       mb._keep, mb._u, mb._v, mb._cell, mb.xyz, mb.pu, mb.pv, mb.cell_of, gr._z_max,
-                       gr._z_min)
+        params = select_params(cfg, gr.rings if mrf else 0)
+        select_and_bin(points, params, t, not mrf, mrf, mb._keep, mb._u, mb._v, mb._cell, mb.xyz, mb.pu,
+                       mb.pv, mb.cell_of, gr.z_max, gr.z_min)
 
     if mrf:
         # the builder's fused path: the mrf binning happens while the selected returns are gathered
         def select_and_ground():
             select_project()
-            mrf_label_cells(gr._z_max, gr._z_min, g.mrf_threshold_m, g.empty_ground_z_m, gr.rings,
-                            gr._h_ground, gr._cell_ground)
+            gr.label_binned_cells()
 
         stages = {
             "select+project+ground (mrf)": select_and_ground,
-            "rasterise (+ground flags)": lambda: flag_and_rasterise(mb.cell_of, gr._cell_ground, mb.pu, mb.pv,
+            "rasterise (+ground flags)": lambda: flag_and_rasterise(mb.cell_of, gr.cell_ground, mb.pu, mb.pv,
                                                                     n, mb.is_ground, mb.occupied),
         }
     else:

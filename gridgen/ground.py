@@ -244,19 +244,38 @@ def ground_ransac(
 
 
 class GroundRemover:
-    """Preallocated ground classifier for one ``[ground]`` configuration."""
+    """Preallocated ground classifier for one ``[ground]`` configuration.
+
+    ``z_max``/``z_min`` (the z range of each ``mrf`` cell) and ``cell_ground`` are its public scratch: the
+    measurement kernels bin returns into them while selecting, then call :meth:`label_binned_cells`.
+    """
 
     def __init__(self, ground: GroundSection) -> None:
         self.ground = ground
         self.rings = mrf_rings(ground.max_xy_m, ground.mrf_cell_m)
         side = 2 * self.rings + 1
-        self._z_max = np.empty(side * side, dtype=np.float32)
-        self._z_min = np.empty(side * side, dtype=np.float32)
+        self.z_max = np.empty(side * side, dtype=np.float32)
+        self.z_min = np.empty(side * side, dtype=np.float32)
         self._h_ground = np.empty(side * side, dtype=np.float64)
-        self._cell_ground = np.empty(side * side, dtype=np.bool_)
+        self.cell_ground = np.empty(side * side, dtype=np.bool_)
         self._counts = np.zeros(band_bins(ground.max_z_m), dtype=np.int64)
         self.plane = np.zeros(4, dtype=np.float64)
         self._cell_of = np.empty(0, dtype=np.int32)
+
+    def label_binned_cells(self) -> np.ndarray:
+        """Label the ``mrf`` cells from the z ranges binned into ``z_max``/``z_min`` (by ``mrf_bin_point``
+        or the measurement kernels' fused binning); returns ``cell_ground``, the ground flag per cell."""
+        g = self.ground
+        mrf_label_cells(
+            self.z_max,
+            self.z_min,
+            g.mrf_threshold_m,
+            g.empty_ground_z_m,
+            self.rings,
+            self._h_ground,
+            self.cell_ground,
+        )
+        return self.cell_ground
 
     def classify(self, xyz: np.ndarray, n: int, is_ground: np.ndarray) -> None:
         """Write ground flags of ``xyz[:n]`` (sensor frame) into ``is_ground[:n]``."""
@@ -273,10 +292,10 @@ class GroundRemover:
                 self.rings,
                 is_ground,
                 self._cell_of,
-                self._z_max,
-                self._z_min,
+                self.z_max,
+                self.z_min,
                 self._h_ground,
-                self._cell_ground,
+                self.cell_ground,
             )
         elif g.method == "band":
             ground_band(xyz, n, g.band_height_m, g.empty_ground_z_m, self._counts, is_ground)

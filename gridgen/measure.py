@@ -8,12 +8,13 @@ rasterised and free space is cast. Labels: 0 unknown, 1 occupied, 2 free, 3 ego.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numba
 import numpy as np
 
 from gridgen.config import GridConfig
-from gridgen.ground import GroundRemover, mrf_label_cells
+from gridgen.ground import GroundRemover
 from gridgen.ground_reference import ReferenceGroundSelector
 from gridgen.raycast import (
     FRAC_BITS,
@@ -35,27 +36,58 @@ SELECT_CHUNK = 4096
 FOOTPRINT_TOLERANCE_M = 1e-9
 
 
+class SelectParams(NamedTuple):
+    """What the selection kernels read of the configuration, built once (:func:`select_params`) and passed
+    as one typed tuple, so two of its floats can never swap places in a call.
+
+    The crop (``max_z``, ``max_xy``) and ego filter (``box_*``, ``min_range``) in the sensor frame, the grid
+    (``resolution``, ``cells``) and the ``mrf`` binning (``inv_mrf_cell``, ``rings``; rings 0: none).
+    """
+
+    max_z: float
+    max_xy: float
+    box_x_min: float
+    box_x_max: float
+    box_half_width: float
+    min_range: float
+    resolution: float
+    cells: int
+    inv_mrf_cell: float
+    rings: int
+
+
+def select_params(config: GridConfig, rings: int = 0) -> SelectParams:
+    """The selection kernels' parameters of ``config``; ``rings`` > 0 bins kept returns into ``mrf`` cells."""
+    g, e = config.ground, config.ego
+    return SelectParams(
+        float(g.max_z_m),
+        float(g.max_xy_m),
+        float(e.box_x_min_m),
+        float(e.box_x_max_m),
+        float(e.box_half_width_m),
+        float(e.min_range_m),
+        float(config.grid.resolution_m),
+        int(config.grid.size),
+        1.0 / float(g.mrf_cell_m),
+        int(rings),
+    )
+
+
 @numba.njit(cache=True, nogil=True, inline="always")
 def _mark_strided(
     flat: np.ndarray,
     stride: int,
-    max_z: float,
-    max_xy: float,
-    box_x_min: float,
-    box_x_max: float,
-    box_half_width: float,
-    min_range: float,
+    params: SelectParams,
     t: np.ndarray,
-    resolution: float,
-    cells: int,
-    inv_cell: float,
-    rings: int,
     keep: np.ndarray,
     u: np.ndarray,
     v: np.ndarray,
     cell: np.ndarray,
 ) -> None:
     """The loop of ``mark_points`` over the flat sweep, rows ``stride`` floats apart."""
+    max_z, max_xy, min_range = params.max_z, params.max_xy, params.min_range
+    box_x_min, box_x_max, box_half_width = params.box_x_min, params.box_x_max, params.box_half_width
+    resolution, cells, inv_cell, rings = params.resolution, params.cells, params.inv_mrf_cell, params.rings
     t00, t01, t02, t03 = t[0, 0], t[0, 1], t[0, 2], t[0, 3]
     t10, t11, t12, t13 = t[1, 0], t[1, 1], t[1, 2], t[1, 3]
     scale = ONE / resolution
@@ -93,17 +125,8 @@ def _mark_strided(
 @numba.njit(cache=True, nogil=True)
 def mark_points(
     points: np.ndarray,
-    max_z: float,
-    max_xy: float,
-    box_x_min: float,
-    box_x_max: float,
-    box_half_width: float,
-    min_range: float,
+    params: SelectParams,
     grid_from_sensor: np.ndarray,
-    resolution: float,
-    cells: int,
-    mrf_cell_m: float,
-    rings: int,
     keep: np.ndarray,
     u: np.ndarray,
     v: np.ndarray,
@@ -119,67 +142,12 @@ def mark_points(
     """
     flat = points.reshape(-1)
     t = grid_from_sensor
-    inv_cell = 1.0 / mrf_cell_m
     if points.shape[1] == 4:
-        _mark_strided(
-            flat,
-            4,
-            max_z,
-            max_xy,
-            box_x_min,
-            box_x_max,
-            box_half_width,
-            min_range,
-            t,
-            resolution,
-            cells,
-            inv_cell,
-            rings,
-            keep,
-            u,
-            v,
-            cell,
-        )
+        _mark_strided(flat, 4, params, t, keep, u, v, cell)
     elif points.shape[1] == 3:
-        _mark_strided(
-            flat,
-            3,
-            max_z,
-            max_xy,
-            box_x_min,
-            box_x_max,
-            box_half_width,
-            min_range,
-            t,
-            resolution,
-            cells,
-            inv_cell,
-            rings,
-            keep,
-            u,
-            v,
-            cell,
-        )
+        _mark_strided(flat, 3, params, t, keep, u, v, cell)
     else:
-        _mark_strided(
-            flat,
-            points.shape[1],
-            max_z,
-            max_xy,
-            box_x_min,
-            box_x_max,
-            box_half_width,
-            min_range,
-            t,
-            resolution,
-            cells,
-            inv_cell,
-            rings,
-            keep,
-            u,
-            v,
-            cell,
-        )
+        _mark_strided(flat, points.shape[1], params, t, keep, u, v, cell)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -228,17 +196,8 @@ def compact_points(
 @numba.njit(cache=True, nogil=True)
 def select_and_bin(
     points: np.ndarray,
-    max_z: float,
-    max_xy: float,
-    box_x_min: float,
-    box_x_max: float,
-    box_half_width: float,
-    min_range: float,
+    params: SelectParams,
     grid_from_sensor: np.ndarray,
-    resolution: float,
-    cells: int,
-    mrf_cell_m: float,
-    rings: int,
     write_xyz: bool,
     bin_mrf: bool,
     keep: np.ndarray,
@@ -264,24 +223,7 @@ def select_and_bin(
     for start in range(0, total, SELECT_CHUNK):
         stop = min(start + SELECT_CHUNK, total)
         chunk = points[start:stop]
-        mark_points(
-            chunk,
-            max_z,
-            max_xy,
-            box_x_min,
-            box_x_max,
-            box_half_width,
-            min_range,
-            grid_from_sensor,
-            resolution,
-            cells,
-            mrf_cell_m,
-            rings,
-            keep,
-            u,
-            v,
-            cell,
-        )
+        mark_points(chunk, params, grid_from_sensor, keep, u, v, cell)
         n += compact_points(
             chunk, keep, u, v, cell, write_xyz, bin_mrf, out[n:], pu[n:], pv[n:], cell_of[n:], z_max, z_min
         )
@@ -291,15 +233,8 @@ def select_and_bin(
 @numba.njit(cache=True, nogil=True)
 def select_points(
     points: np.ndarray,
-    max_z: float,
-    max_xy: float,
-    box_x_min: float,
-    box_x_max: float,
-    box_half_width: float,
-    min_range: float,
+    params: SelectParams,
     grid_from_sensor: np.ndarray,
-    resolution: float,
-    cells: int,
     out: np.ndarray,
     pu: np.ndarray,
     pv: np.ndarray,
@@ -309,31 +244,15 @@ def select_points(
     ``points`` is a C-contiguous N×k float32 sweep; ``out[:n]`` receives the kept returns in the
     sensor frame, ``pu[:n]``, ``pv[:n]`` their fixed-point grid coordinates (see ``raycast``) after
     ``grid_from_sensor``: ``mark_points`` then ``compact_points``, on scratch it allocates
-    (``MeasurementBuilder`` keeps its own and goes through ``select_and_bin``).
+    (``MeasurementBuilder`` keeps its own and goes through ``select_and_bin``). ``params.rings`` is
+    ignored: no ``mrf`` binning here.
     """
     count = points.shape[0]
     keep = np.empty(count, dtype=np.bool_)
     u = np.empty(count, dtype=np.int32)
     v = np.empty(count, dtype=np.int32)
     cell = np.empty(count, dtype=np.int32)
-    mark_points(
-        points,
-        max_z,
-        max_xy,
-        box_x_min,
-        box_x_max,
-        box_half_width,
-        min_range,
-        grid_from_sensor,
-        resolution,
-        cells,
-        1.0,
-        0,
-        keep,
-        u,
-        v,
-        cell,
-    )
+    mark_points(points, params, grid_from_sensor, keep, u, v, cell)
     no_cells = np.empty(0, dtype=np.float32)
     return compact_points(points, keep, u, v, cell, True, False, out, pu, pv, cell, no_cells, no_cells)
 
@@ -452,6 +371,8 @@ class MeasurementBuilder:
         if size > MAX_GRID_CELLS:
             raise ValueError(f"grid.size {size} exceeds the ray kernels' limit of {MAX_GRID_CELLS}")
         self.ground = GroundRemover(config.ground)
+        self._params = select_params(config)
+        self._params_mrf = select_params(config, self.ground.rings)
         self.reference_ground = (
             ReferenceGroundSelector(config) if config.ground.method == "mrf_reference" else None
         )
@@ -536,24 +457,12 @@ class MeasurementBuilder:
 
     def _select(self, points: np.ndarray, t: np.ndarray, mrf: bool) -> int:
         """Crop, ego filter, ground flags and obstacle cells of the kernels' own ground methods."""
-        cfg = self.config
-        res = cfg.grid.resolution_m
-        size = cfg.grid.size
-        g, e = cfg.ground, cfg.ego
         gr = self.ground
+        params = self._params_mrf if mrf else self._params
         n = select_and_bin(
             points,
-            g.max_z_m,
-            g.max_xy_m,
-            e.box_x_min_m,
-            e.box_x_max_m,
-            e.box_half_width_m,
-            e.min_range_m,
+            params,
             t,
-            res,
-            size,
-            g.mrf_cell_m,
-            gr.rings if mrf else 0,
             not mrf,
             mrf,
             self._keep,
@@ -564,22 +473,12 @@ class MeasurementBuilder:
             self.pu,
             self.pv,
             self.cell_of,
-            gr._z_max,
-            gr._z_min,
+            gr.z_max,
+            gr.z_min,
         )
         if mrf:
-            mrf_label_cells(
-                gr._z_max,
-                gr._z_min,
-                g.mrf_threshold_m,
-                g.empty_ground_z_m,
-                gr.rings,
-                gr._h_ground,
-                gr._cell_ground,
-            )
-            flag_and_rasterise(
-                self.cell_of, gr._cell_ground, self.pu, self.pv, n, self.is_ground, self.occupied
-            )
+            cell_ground = gr.label_binned_cells()
+            flag_and_rasterise(self.cell_of, cell_ground, self.pu, self.pv, n, self.is_ground, self.occupied)
         else:
             gr.classify(self.xyz, n, self.is_ground)
             rasterise_obstacles(self.pu, self.pv, self.is_ground, n, self.occupied)

@@ -11,7 +11,17 @@ import pytest
 from conftest import SHARED_DATA as DATA
 from gridgen import ground, raycast
 from gridgen.config import GridConfig
-from gridgen.measure import EGO, FREE, OCCUPIED, UNKNOWN, MeasurementBuilder, measurement_grid, select_points
+from gridgen.measure import (
+    EGO,
+    FREE,
+    OCCUPIED,
+    UNKNOWN,
+    MeasurementBuilder,
+    SelectParams,
+    measurement_grid,
+    select_params,
+    select_points,
+)
 
 KITTI_SWEEPS = (
     DATA
@@ -86,21 +96,7 @@ def test_select_points_matches_reference():
     out = np.empty((5000, 3), dtype=np.float32)
     pu = np.empty(5000, dtype=np.int64)
     pv = np.empty(5000, dtype=np.int64)
-    n = select_points(
-        pts,
-        cfg.ground.max_z_m,
-        cfg.ground.max_xy_m,
-        cfg.ego.box_x_min_m,
-        cfg.ego.box_x_max_m,
-        cfg.ego.box_half_width_m,
-        cfg.ego.min_range_m,
-        t,
-        cfg.grid.resolution_m,
-        cfg.grid.size,
-        out,
-        pu,
-        pv,
-    )
+    n = select_points(pts, select_params(cfg), t, out, pu, pv)
     want = ref.select_points(pts, cfg.ground, cfg.ego)
     np.testing.assert_array_equal(out[:n], want)
     want_u, want_v = ref.project_points(want, t, cfg.grid.resolution_m, cfg.grid.size)
@@ -408,3 +404,14 @@ def test_real_kitti_sweep_matches_reference(overrides):
     np.testing.assert_array_equal(labels, want_labels)
     np.testing.assert_allclose(m_o, want_o, atol=1e-7)
     np.testing.assert_allclose(m_f, want_f, atol=1e-7)
+
+
+def test_selection_parameters_are_named_and_built_from_the_configuration():
+    """The kernels take one typed tuple: each field is the configuration value of its name."""
+    settings = {"ego.box_x_min_m": -1.5, "ego.min_range_m": 2.5, "ground.mrf_cell_m": 0.5}
+    cfg = GridConfig().with_overrides(settings)
+    p = select_params(cfg, rings=7)
+    assert isinstance(p, SelectParams) and p.rings == 7 and p.inv_mrf_cell == 2.0
+    assert (p.box_x_min, p.min_range, p.max_z) == (-1.5, 2.5, cfg.ground.max_z_m)
+    assert (p.resolution, p.cells) == (cfg.grid.resolution_m, cfg.grid.size)
+    assert p._fields.index("box_x_min") < p._fields.index("box_x_max")  # swapping needs a name now
