@@ -91,3 +91,29 @@ def test_the_short_commands_run_as_written(tmp_path):
     assert (tmp_path / "drive.mcap").stat().st_size > 10_000
     # the README's next step reuses grid.toml: parse-checked above, and the file it names now exists
     assert any("--config grid.toml" in line for _, line in ALL)
+
+
+def test_the_module_map_lists_every_module():
+    """docs/architecture.md has one row per module of the three packages, and no row for a module gone."""
+    text = (REPO / "docs" / "architecture.md").read_text()
+    listed = set(re.findall(r"^\| `((?:gridgen|models|pipelines)/[\w/]+\.py)` \|", text, re.M))
+    present = {
+        str(p.relative_to(REPO))
+        for pkg in ("gridgen", "models", "pipelines")
+        for p in (REPO / pkg).rglob("*.py")
+    }
+    assert listed == present, (sorted(present - listed), sorted(listed - present))
+
+
+def test_the_packages_import_one_way():
+    """gridgen never imports torch, models or pipelines; models never imports h5py or gridgen."""
+    gridgen_side = (
+        "import sys, gridgen.cli, gridgen.convert, gridgen.export, gridgen.render, gridgen.shard_info; "
+        "bad = [m for m in ('torch', 'models', 'pipelines') if m in sys.modules]; assert not bad, bad"
+    )
+    models_side = (
+        "import sys, models; "
+        "bad = [m for m in sys.modules if m == 'h5py' or m.split('.')[0] == 'gridgen']; assert not bad, bad"
+    )
+    for probe in (gridgen_side, models_side):
+        subprocess.run([sys.executable, "-c", probe], check=True, cwd=REPO)
