@@ -36,31 +36,16 @@ app = typer.Typer(
 )
 
 
-class SynthFormat(str, Enum):
-    kitti = "kitti"
-    mcap = "mcap"
-    rosbag1 = "rosbag1"
+def _choices(name: str, *values: str) -> type[Enum]:
+    """A string Enum of an option's choices (members named like the values, ``-`` read as ``_``)."""
+    return Enum(name, {value.replace("-", "_"): value for value in values}, type=str)  # type: ignore[return-value]
 
 
-class OnError(str, Enum):
-    skip = "skip"
-    stop = "stop"
-
-
-class Executor(str, Enum):
-    process = "process"
-    ray = "ray"
-
-
-class Poses(str, Enum):
-    auto = "auto"
-    identity = "identity"
-    lidar_odometry = "lidar-odometry"
-
-
-class Returns(str, Enum):
-    first = "first"
-    both = "both"
+SynthFormat = _choices("SynthFormat", "kitti", "mcap", "rosbag1")
+OnError = _choices("OnError", "skip", "stop")  # the choices of ConvertOptions.on_error
+Executor = _choices("Executor", "process", "ray")
+Poses = _choices("Poses", "auto", "identity", "lidar-odometry")
+Returns = _choices("Returns", "first", "both")
 
 
 def _version(value: bool) -> None:

@@ -268,18 +268,13 @@ def flag_and_rasterise(
     occupied: np.ndarray,
 ) -> None:
     """Per-point ``mrf`` ground flags from the cell labels, and ``rasterise_obstacles``, in one pass."""
-    h, w = occupied.shape
     occupied[:, :] = 0
     for p in range(n):
         c = cell_of[p]
         g = c >= 0 and cell_ground[c]
         is_ground[p] = g
-        if g:
-            continue
-        i = pu[p] >> FRAC_BITS
-        j = pv[p] >> FRAC_BITS
-        if 0 <= i < h and 0 <= j < w:
-            occupied[i, j] = 1
+        if not g:
+            _occupy(pu[p], pv[p], occupied)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -287,15 +282,19 @@ def rasterise_obstacles(
     pu: np.ndarray, pv: np.ndarray, is_ground: np.ndarray, n: int, occupied: np.ndarray
 ) -> None:
     """Mark the cell of every non-ground return that falls inside the grid as occupied."""
-    h, w = occupied.shape
     occupied[:, :] = 0
     for p in range(n):
-        if is_ground[p]:
-            continue
-        i = pu[p] >> FRAC_BITS
-        j = pv[p] >> FRAC_BITS
-        if 0 <= i < h and 0 <= j < w:
-            occupied[i, j] = 1
+        if not is_ground[p]:
+            _occupy(pu[p], pv[p], occupied)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _occupy(u: int, v: int, occupied: np.ndarray) -> None:
+    """Mark the cell of fixed-point grid coordinates (u, v) occupied when it lies inside the grid."""
+    i = u >> FRAC_BITS
+    j = v >> FRAC_BITS
+    if 0 <= i < occupied.shape[0] and 0 <= j < occupied.shape[1]:
+        occupied[i, j] = 1
 
 
 @numba.njit(cache=True, nogil=True)
