@@ -11,7 +11,7 @@ import numpy as np
 from gridgen.config import GridConfig
 from gridgen.dst import FREE_THRESHOLD, OCCUPIED_THRESHOLD, pignistic_of_masses
 from gridgen.errors import GridgenError, ShardError
-from gridgen.shards import REQUIRED_ATTRS, SHARD_BOX_DTYPE, Shard, check_integrity, file_sha256, read_manifest
+from gridgen.shards import SHARD_BOX_DTYPE, Shard, check_integrity, file_sha256, read_manifest
 
 
 def summarize(path: str | Path, block: int = 64) -> dict:
@@ -135,12 +135,11 @@ def _reason(exc: BaseException) -> str:
 
 
 def _check_schema(shard: Shard, report: Verification) -> None:
+    """What opening the shard does not check already (``Shard`` refuses a file without the format, version,
+    required attributes of the right types or a ``masses`` dataset): the other datasets and their shapes."""
     f = shard.file
     problems = report.problems
-    missing = [k for k in REQUIRED_ATTRS if k not in shard.attrs]
-    if missing:
-        problems.append(f"missing attributes: {', '.join(missing)}")
-    for name in ("masses", "timestamps_ns", "poses"):
+    for name in ("timestamps_ns", "poses"):
         if name not in f:
             problems.append(f"missing dataset {name!r}")
     if problems:

@@ -588,6 +588,12 @@ def legacy_v1(shard: Path) -> None:
                 del f[name].attrs["sha256"]
 
 
+def drop_poses(shard: Path) -> None:
+    """A shard whose poses dataset is gone: it still opens, and --verify names what is missing."""
+    with h5py.File(shard, "r+") as f:
+        del f["poses"]
+
+
 def same(shard: Path) -> None:
     """The shard as written."""
 
@@ -700,6 +706,7 @@ CASES: dict[str, Callable[[Path, Path], Case]] = {
         same, ["--animate", lambda r: r / "a.txt"], 1, ["a.txt", ".gif or .mp4"]
     ),  # fmt: skip
     "inspect-missing": inspect_case(lambda s: s.with_name("gone.h5"), [], 1, ["gone.h5", "no such file"]),
+    "inspect-verify-no-poses": inspect_case(drop_poses, ["--verify"], 1, ["missing dataset 'poses'"]),
     "verify-legacy-v1": inspect_case(legacy_v1, ["--verify", "--json"], 0, ['"ok": true']),
 }
 
