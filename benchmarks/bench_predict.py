@@ -15,6 +15,7 @@ everything), so an interrupted benchmark continues where it stopped.
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import subprocess
 import sys
@@ -37,6 +38,35 @@ def run(*args: str) -> float:
     return time.perf_counter() - start
 
 
+def run_parallel(commands: list[list[str]], jobs: int) -> dict[str, float]:
+    """Run ``fit`` commands ``jobs`` at a time, each on 1 / jobs of the cores; {"fit MODEL": seconds}."""
+    env = dict(os.environ)
+    if jobs > 1:
+        env["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // jobs))
+    pending, running, times = list(commands), [], {}
+    while pending or running:
+        while pending and len(running) < jobs:
+            args = pending.pop(0)
+            log = open(Path(args[args.index("--out") + 1]).with_suffix(".log"), "w")  # noqa: SIM115
+            proc = subprocess.Popen(
+                [str(BIN / args[0]), *args[1:]], stdout=log, stderr=subprocess.STDOUT, env=env
+            )
+            running.append((proc, args, log, time.perf_counter()))
+        time.sleep(1.0)
+        for item in list(running):
+            proc, args, log, started = item
+            if proc.poll() is None:
+                continue
+            running.remove(item)
+            log.close()
+            model = args[args.index("--model") + 1]
+            if proc.returncode != 0:
+                raise SystemExit(f"failed: {' '.join(args)} (see {log.name})")
+            times[f"fit {model}"] = time.perf_counter() - started
+            print(f"trained {model} in {times[f'fit {model}'] / 60:.1f} min", flush=True)
+    return times
+
+
 def drive(k: int) -> str:
     return f"2000_01_01_drive_{k:04d}_sync"
 
@@ -52,6 +82,7 @@ def main() -> None:
     parser.add_argument("--models", default=",".join(LEARNED), help="Comma-separated models to train.")
     parser.add_argument("--preset", default="cpu", help="Training preset of every model.")
     parser.add_argument("--fresh", action="store_true", help="Delete WORK first.")
+    parser.add_argument("--jobs", type=int, default=1, help="Models trained at once (cores shared out).")
     parser.add_argument("settings", nargs="*", help="Extra key=value training settings for every model.")
     args = parser.parse_args()
     work: Path = args.work
@@ -78,39 +109,22 @@ def main() -> None:
             "--quiet",
         )
         times["convert"] = run("gridgen", "convert", str(work / "logs"), "-o", str(work / "shards"), "-q")
-    reports = []
-    for model in [m for m in args.models.split(",") if m]:
-        run_dir, report = work / "runs" / model, work / "reports" / model
+    reports, jobs = [], []
+    names = [m for m in args.models.split(",") if m]
+    for model in names:
+        run_dir = work / "runs" / model
         if not (run_dir / "best.pt").exists():
-            if run_dir.exists():
-                shutil.rmtree(run_dir)
-            times[f"fit {model}"] = run(
-                "train-models",
-                "fit",
-                "--data",
-                str(work / "shards"),
-                "--model",
-                model,
-                "--out",
-                str(run_dir),
-                "--preset",
-                args.preset,
-                *split,
-                "progress=false",
-                *args.settings,
-            )
-            print(f"trained {model} in {times[f'fit {model}'] / 60:.1f} min", flush=True)
+            fit = ["train-models", "fit", "--data", str(work / "shards"), "--model", model]
+            fit += ["--out", str(run_dir), "--preset", args.preset, *split, "progress=false", "--overwrite"]
+            jobs.append(fit + args.settings)
+    times.update(run_parallel(jobs, args.jobs))
+    for model in names:
+        run_dir, report = work / "runs" / model, work / "reports" / model
         if not (report / "metrics.json").exists() or f"fit {model}" in times:
             times[f"evaluate {model}"] = run(
-                "train-models",
-                "evaluate",
-                "--checkpoint",
-                str(run_dir),
-                "--data",
-                str(work / "shards"),
-                "--out",
-                str(report),
-            )
+                "train-models", "evaluate", "--checkpoint", str(run_dir), "--data", str(work / "shards"),
+                "--out", str(report),
+            )  # fmt: skip
         reports.append(str(report))
     if not reports:  # the baselines alone, on the windows the preset would score
         report = work / "reports" / "persistence"

@@ -99,8 +99,11 @@ class ConvLSTM(nn.Module):
         forget_bias: float = 1.0,
         head: str = "direct",
         motion: bool = False,
+        blend: bool = False,
     ):
         super().__init__()
+        if blend and not motion:
+            raise ValueError("blend=True mixes the moved and the unmoved grid: it needs motion=True")
         self.evidential = check_head(head) == "evidential"
         self.motion = GlobalMotion(channels[-1]) if check_motion(motion, head) else None
         if len(channels) < 1:
@@ -120,7 +123,7 @@ class ConvLSTM(nn.Module):
             for a, b in zip(top_down, out_widths, strict=True)
         )
         self.head = (
-            EvidentialHead(out_widths[-1], 1)
+            EvidentialHead(out_widths[-1], 1, blend=blend)
             if self.evidential
             else nn.Conv2d(out_widths[-1], in_channels, 1)
         )
@@ -142,8 +145,8 @@ class ConvLSTM(nn.Module):
             h = F.leaky_relu(up(new[-1].h), 0.2)
         if not self.evidential:
             return torch.sigmoid(self.head(h)), new
-        previous = x if self.motion is None else GlobalMotion.warp(x, self.motion(deepest))
-        return self.head(h, previous), new
+        moved = None if self.motion is None else GlobalMotion.warp(x, self.motion(deepest))
+        return self.head(h, x, moved), new
 
     def forward(self, frames: torch.Tensor, n_context: int) -> torch.Tensor:
         """(B, T, C, H, W) grids in [0, 1] -> (B, T, C, H, W) one-step-ahead predictions in (0, 1)."""
@@ -152,7 +155,10 @@ class ConvLSTM(nn.Module):
 
 
 @register_model(
-    presets={"quick": {"channels": [16, 32, 32]}, "cpu": {"channels": [16, 32, 32], "head": "evidential"}},
+    presets={
+        "quick": {"channels": [16, 32, 32]},
+        "cpu": {"channels": [16, 32, 32], "head": "evidential", "motion": True, "blend": True},
+    },
     legacy_state=upgrade_legacy_state,
 )
 def convlstm(**overrides: Any) -> ConvLSTM:

@@ -211,7 +211,15 @@ class EvidentialHead(nn.Module):
     (Mohajerin & Rohani 2019 learn the difference to the last grid the same way).
     """
 
-    def __init__(self, in_channels: int, kernel_size: int = 3, *, residual: bool = True, scale: int = 1):
+    def __init__(
+        self,
+        in_channels: int,
+        kernel_size: int = 3,
+        *,
+        residual: bool = True,
+        scale: int = 1,
+        blend: bool = False,
+    ):
         super().__init__()
         self.residual = residual
         self.scale = scale
@@ -219,18 +227,37 @@ class EvidentialHead(nn.Module):
         if residual:
             nn.init.zeros_(self.conv.weight)
             nn.init.zeros_(self.conv.bias)
+        # blend: per cell, how much of the moved grid (the static world under ego motion) against the grid
+        # as it was (objects moving along with the ego vehicle); starts at 95 % moved
+        self.mask = (
+            nn.Conv2d(in_channels, scale * scale, kernel_size, padding=kernel_size // 2) if blend else None
+        )
+        if self.mask is not None:
+            nn.init.zeros_(self.mask.weight)
+            nn.init.constant_(self.mask.bias, 3.0)
 
-    def forward(self, features: Tensor, previous: Tensor | None = None) -> Tensor:
-        """(B, in, h, w) features [and (B, 2, H, W) previous masses] → (B, 2, H, W) masses."""
+    def forward(
+        self, features: Tensor, previous: Tensor | None = None, moved: Tensor | None = None
+    ) -> Tensor:
+        """(B, in, h, w) features [and (B, 2, H, W) previous masses, and the previous grid moved by the
+        learned motion] → (B, 2, H, W) masses."""
         logits = self.conv(features).float()
         if self.scale > 1:
             logits = F.pixel_shuffle(logits, self.scale)
         if self.residual:
             if previous is None:
                 raise ValueError("a residual evidential head needs the previous grid")
+            if moved is not None:
+                previous = moved if self.mask is None else self._blend(features, previous, moved)
             logits = logits + mass_log_prior(previous)
         # float32 even under autocast: bf16 rounding of the two probabilities could break m_O + m_F ≤ 1
         return torch.softmax(logits, dim=1)[:, :2]
+
+    def _blend(self, features: Tensor, previous: Tensor, moved: Tensor) -> Tensor:
+        weight = torch.sigmoid(self.mask(features).float())
+        if self.scale > 1:
+            weight = F.pixel_shuffle(weight, self.scale)
+        return weight * moved.float() + (1.0 - weight) * previous.float()  # a mixture of masses is a mass
 
 
 class GlobalMotion(nn.Module):

@@ -85,9 +85,12 @@ class PredNet(nn.Module):
         channels_last: bool = True,
         head: str = "direct",
         motion: bool = False,
+        blend: bool = False,
     ) -> None:
         super().__init__()
         self.head = check_head(head)
+        if blend and not motion:
+            raise ValueError("blend=True mixes the moved and the unmoved grid: it needs motion=True")
         a_sizes = tuple(stack_sizes)
         r_sizes = tuple(r_stack_sizes) if r_stack_sizes is not None else a_sizes
         n = len(a_sizes)
@@ -118,7 +121,7 @@ class PredNet(nn.Module):
                     raise ValueError(
                         f"the evidential head predicts 2 mass channels, stack_sizes[0] = {a_sizes[0]}"
                     )
-                self.ahat_convs.append(EvidentialHead(r_sizes[0], k))
+                self.ahat_convs.append(EvidentialHead(r_sizes[0], k, blend=blend))
             else:
                 self.ahat_convs.append(nn.Conv2d(r_sizes[layer], a_sizes[layer], k, padding=k // 2))
             if layer < n - 1:
@@ -194,9 +197,10 @@ class PredNet(nn.Module):
             for layer in range(self.n_layers):
                 if layer == 0 and self.head == "evidential":
                     last = self._last_grid(frames, predictions, t, n_context)
-                    if self.motion is not None:
-                        last = GlobalMotion.warp(last, self.motion(states[-1].h))
-                    ahat = self.ahat_convs[0](states[0].h, last)
+                    moved = (
+                        None if self.motion is None else GlobalMotion.warp(last, self.motion(states[-1].h))
+                    )
+                    ahat = self.ahat_convs[0](states[0].h, last, moved)
                     ahat = ahat.to(target.dtype).contiguous(memory_format=layouts[0])
                 else:
                     ahat = F.relu(self.ahat_convs[layer](states[layer].h))
@@ -242,10 +246,17 @@ def _cells_at(
 
 
 QUICK_STACKS = {"stack_sizes": [2, 16, 32, 64]}
-CPU_STACKS = {"stack_sizes": [2, 16, 32, 64], "r_stack_sizes": [16, 16, 32, 64], "head": "evidential"}
+CPU_STACKS = {
+    "stack_sizes": [2, 16, 32, 64],
+    "r_stack_sizes": [16, 16, 32, 64],
+    "head": "evidential",
+    "motion": True,
+    "blend": True,
+}
 PREDNET_PRESETS = {"quick": QUICK_STACKS, "cpu": CPU_STACKS}
 """Training-preset sizes: about 1/3 of the paper's widths (attention keeps d_k = d_v = 0.25 × channels and
-4 heads); ``cpu`` widens R_0 to 16 channels, which feed its evidential head."""
+4 heads); ``cpu`` widens R_0 to 16 channels, which feed its evidential head, and moves the previous grid by a
+learned global motion blended per cell with the unmoved grid."""
 
 
 @register_model(presets=PREDNET_PRESETS, grid_sized=True, error_mode=True, plot_style=("orange", "*"))

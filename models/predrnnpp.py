@@ -140,8 +140,11 @@ class PredRNNPlusPlus(nn.Module):
         forget_bias: float = 1.0,
         head: str = "direct",
         motion: bool = False,
+        blend: bool = False,
     ):
         super().__init__()
+        if blend and not motion:
+            raise ValueError("blend=True mixes the moved and the unmoved grid: it needs motion=True")
         self.evidential = check_head(head) == "evidential"
         self.motion = GlobalMotion(hidden[-1]) if check_motion(motion, head) else None
         hidden = tuple(hidden)
@@ -160,7 +163,7 @@ class PredRNNPlusPlus(nn.Module):
         )
         self.highway = GradientHighwayUnit(in_channels=hidden[0], hidden=hidden[0], kernel_size=kernel_size)
         if self.evidential:
-            self.head = EvidentialHead(hidden[-1], 1, scale=patch_size)
+            self.head = EvidentialHead(hidden[-1], 1, scale=patch_size, blend=blend)
         else:
             self.head = nn.Conv2d(hidden[-1], patched, 1)
 
@@ -176,8 +179,8 @@ class PredRNNPlusPlus(nn.Module):
                 z = self.highway(h, z)
                 h = z
         if self.evidential:
-            previous = x if self.motion is None else GlobalMotion.warp(x, self.motion(h))
-            return self.head(h, previous), (new_layers, memory, z)
+            moved = None if self.motion is None else GlobalMotion.warp(x, self.motion(h))
+            return self.head(h, x, moved), (new_layers, memory, z)
         out = torch.sigmoid(depth_to_space(self.head(h), self.patch_size))
         return out, (new_layers, memory, z)
 
@@ -190,7 +193,7 @@ class PredRNNPlusPlus(nn.Module):
 @register_model(
     presets={
         "quick": {"hidden": [16, 16, 16, 16]},
-        "cpu": {"hidden": [16, 16, 16, 16], "head": "evidential"},
+        "cpu": {"hidden": [16, 16, 16, 16], "head": "evidential", "motion": True, "blend": True},
     },
     plot_style=("purple", "+"),
 )

@@ -166,7 +166,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "t5_lr": 5e-4,
         "t5_lr_late": 1e-4,
         "t5_drop_at": 0.67,
-        "occupied_weight": 2.0,
+        "occupied_weight": 7.0,
         "val_windows": 8,
         "log_every": 10,
         "num_workers": 0,
