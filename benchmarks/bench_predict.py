@@ -47,7 +47,9 @@ def run_parallel(commands: list[list[str]], jobs: int) -> dict[str, float]:
     while pending or running:
         while pending and len(running) < jobs:
             args = pending.pop(0)
-            log = open(Path(args[args.index("--out") + 1]).with_suffix(".log"), "w")  # noqa: SIM115
+            log_path = Path(args[args.index("--out") + 1]).with_suffix(".log")
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+            log = open(log_path, "w")  # noqa: SIM115
             proc = subprocess.Popen(
                 [str(BIN / args[0]), *args[1:]], stdout=log, stderr=subprocess.STDOUT, env=env
             )
