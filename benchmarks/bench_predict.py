@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 from _machine import describe
+from _project import compare
 
 LEARNED = ("prednet", "prednet_taa", "prednet_saa", "predrnnpp", "cdna", "convlstm")
 BIN = Path(sys.executable).parent
@@ -144,12 +145,7 @@ def main() -> None:
             *split,
         )
         reports.append(str(report))
-    table = subprocess.run(
-        [str(BIN / "train-models"), "compare", *reports, "--out", str(work / "report")],
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout
+    table = compare(reports, work / "report")
     print()
     print(table)
     print("wall time per step:")

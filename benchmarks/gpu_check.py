@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import torch
+from _project import compare
 
 import models
 from pipelines.config import TrainConfig
@@ -145,12 +146,7 @@ def protocol(args: argparse.Namespace) -> None:
             capture_output=True,
         )
         reports.append(str(report))
-    table = subprocess.run(
-        [str(bin_ / "train-models"), "compare", *reports, "--out", str(work / "report")],
-        check=True,
-        capture_output=True,
-        text=True,
-    ).stdout
+    table = compare(reports, work / "report")
     print(table)
 
 

@@ -1,0 +1,15 @@
+"""The project's own commands, as the benchmarks run them: from the virtual environment they are run with."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+
+
+def compare(reports: list[str], out: Path) -> str:
+    """``train-models compare REPORTS --out OUT``; its table and standings."""
+    command = [str(BIN / "train-models"), "compare", *reports, "--out", str(out)]
+    return subprocess.run(command, capture_output=True, text=True, check=True).stdout
