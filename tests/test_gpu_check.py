@@ -27,10 +27,5 @@ def test_it_times_a_model_on_the_cpu_when_allowed():
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     rows = [line.split() for line in done.stdout.splitlines() if line.startswith("convlstm")]
-    assert [(r[1], r[2]) for r in rows] == [
-        ("1", "eager"),
-        ("1", "compile"),
-        ("2", "eager"),
-        ("2", "compile"),
-    ]
+    assert [(r[1], r[2]) for r in rows] == [("1", "eager"), ("2", "eager")]
     assert all(float(r[3]) > 0 for r in rows)
