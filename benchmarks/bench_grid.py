@@ -35,6 +35,7 @@ from gridgen.config import GridConfig  # noqa: E402
 from gridgen.fusion import EvidentialGrid, grid_geometry  # noqa: E402
 from gridgen.measure import (  # noqa: E402
     MeasurementBuilder,
+    cell_params,
     ego_footprint,
     flag_and_rasterise,
     label_cells,
@@ -44,8 +45,17 @@ from gridgen.measure import (  # noqa: E402
 )
 from gridgen.raycast import free_space_ray, free_space_reference, to_fixed  # noqa: E402
 
-KITTI = REPO.parent / "shared" / "data" / "kitti_raw_2011_09_26_partial" / "2011_09_26" / \
-    "2011_09_26_drive_0000_sync" / "velodyne_points" / "data" / "0000000000.bin"
+KITTI = (
+    REPO.parent
+    / "shared"
+    / "data"
+    / "kitti_raw_2011_09_26_partial"
+    / "2011_09_26"
+    / "2011_09_26_drive_0000_sync"
+    / "velodyne_points"
+    / "data"
+    / "0000000000.bin"
+)
 
 FIRST_CALL = """
 import time, numpy as np
@@ -88,8 +98,7 @@ def best_ms(fn, repeats: int) -> tuple[float, float, float, float]:
         fn()
         cpu.append(time.thread_time_ns() - c)
         wall.append(time.perf_counter_ns() - t)
-    return (1e-6 * statistics.median(wall), 1e-6 * min(wall), 1e-6 * statistics.median(cpu),
-            1e-6 * min(cpu))
+    return (1e-6 * statistics.median(wall), 1e-6 * min(wall), 1e-6 * statistics.median(cpu), 1e-6 * min(cpu))
 
 
 def numba_stages(points, cfg, repeats):
@@ -100,7 +109,7 @@ def numba_stages(points, cfg, repeats):
     res, size = cfg.grid.resolution_m, cfg.grid.size
     labels, z_o, z_f = mb(points, t)  # compiles / loads every kernel
     grid.update(labels, z_o, z_f, np.eye(4), 0)
-    g, e, m = cfg.ground, cfg.ego, cfg.masses
+    g = cfg.ground
     n = mb.n_selected
     su = sv = np.int64(to_fixed(0.0, res, size))
     gr = mb.ground
@@ -108,8 +117,23 @@ def numba_stages(points, cfg, repeats):
 
     def select_project():
         params = select_params(cfg, gr.rings if mrf else 0)
-        select_and_bin(points, params, t, not mrf, mrf, mb._keep, mb._u, mb._v, mb._cell, mb.xyz, mb.pu,
-                       mb.pv, mb.cell_of, gr.z_max, gr.z_min)
+        select_and_bin(
+            points,
+            params,
+            t,
+            not mrf,
+            mrf,
+            mb._keep,
+            mb._u,
+            mb._v,
+            mb._cell,
+            mb.xyz,
+            mb.pu,
+            mb.pv,
+            mb.cell_of,
+            gr.z_max,
+            gr.z_min,
+        )
 
     if mrf:
         # the builder's fused path: the mrf binning happens while the selected returns are gathered
@@ -119,8 +143,9 @@ def numba_stages(points, cfg, repeats):
 
         stages = {
             "select+project+ground (mrf)": select_and_ground,
-            "rasterise (+ground flags)": lambda: flag_and_rasterise(mb.cell_of, gr.cell_ground, mb.pu, mb.pv,
-                                                                    n, mb.is_ground, mb.occupied),
+            "rasterise (+ground flags)": lambda: flag_and_rasterise(
+                mb.cell_of, gr.cell_ground, mb.pu, mb.pv, n, mb.is_ground, mb.occupied
+            ),
         }
     else:
         stages = {
@@ -131,12 +156,14 @@ def numba_stages(points, cfg, repeats):
     if cfg.free_space.method == "ray":
         stages["free space (ray)"] = lambda: free_space_ray(su, sv, mb.pu, mb.pv, n, mb.free, mb._fan)
     else:
-        stages["free space (reference)"] = lambda: free_space_reference(su, sv, mb._targets, mb.occupied,
-                                                                        mb.free)
+        stages["free space (reference)"] = lambda: free_space_reference(
+            su, sv, mb._targets, mb.occupied, mb.free
+        )
+    cells = cell_params(cfg)  # as the builder passes them: the footprint box, not the drop box
     stages["ego + labels"] = lambda: (
-        ego_footprint(t, res, e.box_x_min_m, e.box_x_max_m, e.box_half_width_m, mb.ego),
-        label_cells(mb.occupied, mb.free, mb.ego, e.footprint, m.occupied, m.free, m.ego, mb.labels,
-                    mb.m_o, mb.m_f))
+        ego_footprint(t, cells, mb.ego),
+        label_cells(mb.occupied, mb.free, mb.ego, cells, mb.labels, mb.m_o, mb.m_f),
+    )
     clock = [0]
     moving = [np.eye(4)]
 
@@ -172,11 +199,13 @@ def numpy_stages(points, cfg):
         rings = int(math.ceil(g.max_xy_m / g.mrf_cell_m)) + 1
         is_ground = ref.ground_mrf(xyz, g.mrf_cell_m, g.mrf_threshold_m, g.empty_ground_z_m, rings)
     elif g.method == "band":
-        is_ground, _ = ref.ground_band(xyz, g.band_height_m, g.empty_ground_z_m,
-                                       max(1, int(math.ceil((g.max_z_m + 10.0) / 0.05))))
+        is_ground, _ = ref.ground_band(
+            xyz, g.band_height_m, g.empty_ground_z_m, max(1, int(math.ceil((g.max_z_m + 10.0) / 0.05)))
+        )
     else:
-        is_ground, _, _ = ref.ground_ransac(xyz, g.ransac_iterations, g.ransac_threshold_m, g.ransac_seed,
-                                            g.empty_ground_z_m)
+        is_ground, _, _ = ref.ground_ransac(
+            xyz, g.ransac_iterations, g.ransac_threshold_m, g.ransac_seed, g.empty_ground_z_m
+        )
     out[f"ground ({g.method})"] = time.thread_time() - t1
     if g.method == "mrf":
         out["select+project+ground (mrf)"] = time.thread_time() - t0
@@ -221,8 +250,13 @@ def first_call_seconds(overrides: dict) -> list[tuple[str, float, float]]:
     with tempfile.TemporaryDirectory() as cache:
         env = dict(os.environ, NUMBA_CACHE_DIR=cache, NUMBA_NUM_THREADS="1")
         for label in ("cold (empty numba cache)", "warm (cache from the cold run)"):
-            done = subprocess.run([sys.executable, "-c", FIRST_CALL.format(overrides=overrides)], env=env,
-                                  capture_output=True, text=True, check=True)
+            done = subprocess.run(
+                [sys.executable, "-c", FIRST_CALL.format(overrides=overrides)],
+                env=env,
+                capture_output=True,
+                text=True,
+                check=True,
+            )
             imp, first = (float(v) for v in done.stdout.split())
             rows.append((label, imp, first))
     return rows
@@ -236,21 +270,30 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--no-first-call", action="store_true", help="skip the fresh-process timings")
     args = parser.parse_args()
-    overrides = {"free_space.method": args.free_space, "ground.method": args.ground,
-                 "grid.frame_mode": args.frame_mode}
+    overrides = {
+        "free_space.method": args.free_space,
+        "ground.method": args.ground,
+        "grid.frame_mode": args.frame_mode,
+    }
     cfg = GridConfig().with_overrides(overrides)
     points, source = load_sweep()
-    print(f"sweep: {source}, {len(points)} points; grid {cfg.grid.size}² at {cfg.grid.resolution_m:.3f} m; "
-          f"ground={args.ground} free_space={args.free_space} frame_mode={args.frame_mode}; "
-          f"NUMBA_NUM_THREADS={os.environ['NUMBA_NUM_THREADS']}")
+    print(
+        f"sweep: {source}, {len(points)} points; grid {cfg.grid.size}² at {cfg.grid.resolution_m:.3f} m; "
+        f"ground={args.ground} free_space={args.free_space} frame_mode={args.frame_mode}; "
+        f"NUMBA_NUM_THREADS={os.environ['NUMBA_NUM_THREADS']}"
+    )
     fast = numba_stages(points, cfg, args.repeats)
     slow = numpy_stages(points, cfg)
-    print(f"{'stage':30s} {'numpy cpu':>9s} | {'numba wall med':>14s} {'wall min':>8s} {'cpu med':>7s}"
-          f" {'cpu min':>7s} | {'ratio':>5s}")
+    print(
+        f"{'stage':30s} {'numpy cpu':>9s} | {'numba wall med':>14s} {'wall min':>8s} {'cpu med':>7s}"
+        f" {'cpu min':>7s} | {'ratio':>5s}"
+    )
     for name, (median, least, cpu, cpu_min) in fast.items():
         ratio = slow[name] / cpu
-        print(f"{name:30s} {slow[name]:9.1f} | {median:14.3f} {least:8.3f} {cpu:7.3f} {cpu_min:7.3f} |"
-              f" {ratio:4.0f}x")
+        print(
+            f"{name:30s} {slow[name]:9.1f} | {median:14.3f} {least:8.3f} {cpu:7.3f} {cpu_min:7.3f} |"
+            f" {ratio:4.0f}x"
+        )
     print("ms; ratio = NumPy reference thread CPU (one run) / numba thread CPU median, same run")
     if not args.no_first_call:
         print("first GridBuilder.step in a fresh process (two 20k-point sweeps):")

@@ -44,7 +44,7 @@ def _choices(name: str, *values: str) -> type[Enum]:
 SynthFormat = _choices("SynthFormat", "kitti", "mcap", "rosbag1")
 OnError = _choices("OnError", "skip", "stop")  # the choices of ConvertOptions.on_error
 Executor = _choices("Executor", "process", "ray")
-Poses = _choices("Poses", "auto", "identity", "lidar-odometry")
+Poses = _choices("Poses", "auto", "identity", "icp", "lidar-odometry")  # lidar-odometry: icp's old name
 Returns = _choices("Returns", "first", "both")
 
 
@@ -80,13 +80,14 @@ def _parse_sets(values: list[str] | None) -> dict[str, str]:
     return dict(_key_values(values, "--set", "section.field=value"))
 
 
-def _icp_settings(values: list[str] | None) -> tuple[tuple[str, str], ...]:
-    """``--icp KEY=VALUE`` options as SourceOptions.icp pairs, checked against IcpSettings at once."""
-    from gridgen.icp import IcpSettings
-
-    pairs = tuple(_key_values(values, "--icp", "KEY=VALUE"))
-    IcpSettings.from_settings(dict(pairs))
-    return pairs
+def _pose_mode(poses: Enum) -> str:
+    """The ``--poses`` value; its deprecated spelling ``lidar-odometry`` is read as ``icp``, with a notice."""
+    if poses.value == "lidar-odometry":
+        typer.secho(
+            "note: --poses lidar-odometry is now called --poses icp", fg=typer.colors.YELLOW, err=True
+        )
+        return "icp"
+    return poses.value
 
 
 def _config(config_file: Path | None, sets: list[str] | None, preset: str | None = None) -> GridConfig:
@@ -164,7 +165,8 @@ def convert(
     poses: Annotated[
         Poses,
         typer.Option(
-            help="auto: the log's poses; identity: none; lidar-odometry: estimate by ICP.",
+            help="auto: the log's poses; identity: none; icp: estimate them by ICP ([icp] of --config, "
+            "--icp); lidar-odometry: the old name of icp.",
             rich_help_panel="Input",
         ),
     ] = Poses.auto,
@@ -179,9 +181,14 @@ def convert(
         str | None,
         typer.Option(help="ROS/MCAP PointCloud2 topic (auto-detected).", rich_help_panel="Input"),
     ] = None,
-    odometry_topic: Annotated[
+    odom_topic: Annotated[
         str | None,
-        typer.Option(help="ROS/MCAP nav_msgs/Odometry topic for poses.", rich_help_panel="Input"),
+        typer.Option(
+            "--odom-topic",
+            "--odometry-topic",
+            help="ROS/MCAP nav_msgs/Odometry topic for poses (--odometry-topic: its old name).",
+            rich_help_panel="Input",
+        ),
     ] = None,
     fixed_frame: Annotated[
         str | None,
@@ -204,8 +211,8 @@ def convert(
         list[str] | None,
         typer.Option(
             "--icp",
-            help="An ICP setting for --poses lidar-odometry, e.g. --icp voxel_m=0.3 (repeatable; see "
-            "gridgen.icp.IcpSettings).",
+            help="An ICP setting for --poses icp over the [icp] of --config, e.g. --icp voxel_m=0.3 or "
+            "--icp stages=2:10,1:20 (repeatable; `gridgen config` lists them).",
             rich_help_panel="Input",
         ),
     ] = None,
@@ -259,17 +266,20 @@ def convert(
             raise UsageError(f"--format {fmt!r} is not a known format; known: {', '.join(known_formats())}")
         if address and executor is not Executor.ray:
             raise UsageError("--address is only used with --executor ray")
+        pose_mode = _pose_mode(poses)
+        if pose_mode != "icp" and any(key.startswith("icp.") for key in _parse_sets(sets)):
+            raise UsageError("--set icp.*: ICP settings are only used with --poses icp")
         source = SourceOptions(
-            poses=poses.value,
+            poses=pose_mode,
             nominal_rate_hz=10.0 if nominal_rate is None else nominal_rate,
             allow_nominal_time=nominal_rate is not None,
             pointcloud_topic=topic,
-            odometry_topic=odometry_topic,
+            odometry_topic=odom_topic,
             fixed_frame=fixed_frame,
             lidars=tuple(lidars or ()),
             returns=returns.value,
             pose_file=pose_file,
-            icp=_icp_settings(icp),
+            icp=tuple(_key_values(icp, "--icp", "KEY=VALUE")),
         )
         options = ConvertOptions(
             output=output,

@@ -1,7 +1,7 @@
 """One validated description of how a grid is made: what a shard stores and a dataset checks.
 
 Sections mirror the TOML file layout (``[grid]``, ``[ground]``, ``[ego]``, ``[free_space]``,
-``[masses]``, ``[aging]``); every field has the paper's default.
+``[masses]``, ``[aging]``, and ``[icp]`` for ``--poses icp``); every field has the paper's default.
 """
 
 from __future__ import annotations
@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import sys
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 FRAME_MODES = ("vehicle", "world")
+ICP_BACKENDS = ("auto", "open3d", "numpy")
 GROUND_METHODS = ("mrf", "band", "ransac", "mrf_reference")
 FREE_SPACE_METHODS = ("ray", "reference", "reference_samples")
 
@@ -155,8 +157,55 @@ class AgingSection:
 
 
 @dataclass(frozen=True)
+class IcpSettings:
+    """ICP's knobs (``--poses icp``; defaults suit 10 Hz automotive sweeps): the ``[icp]`` section.
+
+    Attributes:
+        voxel_m: voxel size of the downsampled source sweep (the target uses half of it).
+        min_range_m / max_range_m: points outside this range from the sensor are ignored.
+        normal_radius_m: neighbourhood radius of the target's normal estimates.
+        stages: (max correspondence distance m, iterations) pairs, coarse to fine.
+        min_correspondences: fewer matched points than this means the registration failed.
+        max_lost_sweeps: after this many unregistered sweeps in a row (or at once when the last good
+            sweep is too sparse to register against) the latest sweep becomes the new reference.
+        backend: ``auto`` (open3d when installed), ``open3d`` or ``numpy``.
+    """
+
+    voxel_m: float = 0.5
+    min_range_m: float = 2.5
+    max_range_m: float = 80.0
+    normal_radius_m: float = 1.0
+    stages: tuple[tuple[float, int], ...] = ((2.0, 10), (1.0, 10), (0.5, 20))
+    min_correspondences: int = 100
+    max_lost_sweeps: int = 3
+    backend: str = "auto"
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        _require(self.backend in ICP_BACKENDS, "icp.backend", f"must be one of {ICP_BACKENDS}")
+        _require(self.voxel_m > 0, "icp.voxel_m", "must be > 0")
+        _require(self.normal_radius_m > 0, "icp.normal_radius_m", "must be > 0")
+        _require(bool(self.stages), "icp.stages", "must not be empty")
+
+    def changes(self) -> tuple[tuple[str, str], ...]:
+        """The settings that differ from the defaults, as ``--icp KEY=VALUE`` pairs (what a shard records)."""
+        default = IcpSettings()
+        return tuple(
+            (f.name, flag_text(getattr(self, f.name)))
+            for f in fields(self)
+            if getattr(self, f.name) != getattr(default, f.name)
+        )
+
+
+@dataclass(frozen=True)
 class GridConfig:
-    """Everything that determines a grid sequence; stored as JSON in every shard."""
+    """Everything that determines a grid sequence; stored as JSON in every shard.
+
+    The ``icp`` section applies to ``--poses icp`` only: it enters the canonical JSON and the digest only
+    when asked (``icp=True``, what a conversion with ICP does), so configurations without ICP keep theirs.
+    """
 
     grid: GridSection = field(default_factory=GridSection)
     ground: GroundSection = field(default_factory=GroundSection)
@@ -164,6 +213,7 @@ class GridConfig:
     free_space: FreeSpaceSection = field(default_factory=FreeSpaceSection)
     masses: MassesSection = field(default_factory=MassesSection)
     aging: AgingSection = field(default_factory=AgingSection)
+    icp: IcpSettings = field(default_factory=IcpSettings)
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -173,18 +223,25 @@ class GridConfig:
         """Plain nested dict, section by section."""
         return asdict(self)
 
-    def to_json(self) -> str:
-        """Canonical JSON (sorted keys), the form stored in shards and hashed."""
-        return json.dumps(self.to_dict(), sort_keys=True)
+    def to_json(self, icp: bool = False) -> str:
+        """Canonical JSON (sorted keys), the form stored in shards and hashed; the ``icp`` section only with
+        ``icp`` (poses estimated by ICP)."""
+        data = self.to_dict()
+        if not icp:
+            del data["icp"]
+        return json.dumps(data, sort_keys=True)
 
-    def digest(self) -> str:
-        """Short SHA-256 of the canonical JSON: identifies a configuration in manifests."""
-        return hashlib.sha256(self.to_json().encode()).hexdigest()[:16]
+    def digest(self, icp: bool = False) -> str:
+        """Short SHA-256 of the canonical JSON: identifies a configuration in manifests (with ``icp``, the
+        ICP settings too)."""
+        return hashlib.sha256(self.to_json(icp).encode()).hexdigest()[:16]
 
     def to_toml(self) -> str:
         """The configuration as a TOML document that :func:`load_config` reads back."""
         lines: list[str] = []
         for section, values in self.to_dict().items():
+            if section == "icp":
+                lines.append("# used with --poses icp only (--icp KEY=VALUE overrides it)")
             lines.append(f"[{section}]")
             for key, value in values.items():
                 lines.append(f"{key} = {toml_value(value)}")
@@ -200,6 +257,16 @@ class GridConfig:
                 raise ConfigError(f"override {dotted!r}: expected section.field")
             nested.setdefault(section, {})[key] = value
         return _merge(self, nested)
+
+    def with_icp(self, settings: Iterable[tuple[str, object]]) -> GridConfig:
+        """A copy with ``--icp KEY=VALUE`` pairs applied over the ``[icp]`` section, coerced like a file's."""
+        config = self
+        for key, value in settings:
+            try:
+                config = config.with_overrides({f"icp.{key}": value})
+            except ConfigError as exc:
+                raise ConfigError(f"--icp {key}={value}: {exc}") from None
+        return config
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> GridConfig:
@@ -262,8 +329,9 @@ FALSE_WORDS = ("false", "no", "0")
 def coerce_value(name: str, value: Any, default: Any, error: type[Exception] | None = None) -> Any:
     """``value`` checked against the type of ``default``: the one coercion of ``key=value`` and file values
     for both the grid and the training configuration (a bool takes true/false/yes/no/1/0, an integer or a
-    number also a numeric string, a string also a number, a list also "a,b,c"); ``error`` (default
-    ``ConfigError``) names ``name`` when it does not fit."""
+    number also a numeric string, a string also a number, a list also "a,b,c", a tuple of mixed types is a
+    record, also "a:b", e.g. ``icp.stages`` = "2:10,1:10"); ``error`` (default ``ConfigError``) names
+    ``name`` when it does not fit."""
     error = error or ConfigError
     if isinstance(default, bool):
         if isinstance(value, bool):
@@ -286,18 +354,41 @@ def coerce_value(name: str, value: Any, default: Any, error: type[Exception] | N
             raise error(f"{name} must be a string, got {value!r}")
         return str(value)
     if isinstance(default, (list, tuple)):
+        record = _is_record(default)
         if isinstance(value, str):
-            value = [v for v in value.split(",") if v]
+            value = [v for v in value.split(":" if record else ",") if v]
         if not isinstance(value, (list, tuple)):
             raise error(f"{name} must be a list, got {value!r}")
-        if default:
-            return [coerce_value(f"{name}[{i}]", v, default[0], error) for i, v in enumerate(value)]
-        return list(value)
+        if record:
+            if len(value) != len(default):
+                raise error(f"{name} must be {len(default)} values, got {value!r}")
+            return tuple(
+                coerce_value(f"{name}[{i}]", v, d, error)
+                for i, (v, d) in enumerate(zip(value, default, strict=True))
+            )
+        items = (
+            [coerce_value(f"{name}[{i}]", v, default[0], error) for i, v in enumerate(value)]
+            if default
+            else list(value)
+        )
+        return tuple(items) if isinstance(default, tuple) else items
     if isinstance(default, dict):
         if not isinstance(value, dict):
             raise error(f"{name} must be a table, got {value!r}")
         return dict(value)
     return value
+
+
+def _is_record(default: list | tuple) -> bool:
+    """Whether a sequence default is a fixed-length record (a tuple of values of different types)."""
+    return isinstance(default, tuple) and len({type(v) for v in default}) > 1
+
+
+def flag_text(value: Any) -> str:
+    """A value as it is written after ``KEY=`` on the command line (records "a:b", lists "a,b")."""
+    if isinstance(value, (list, tuple)):
+        return (":" if _is_record(value) else ",").join(flag_text(v) for v in value)
+    return str(value).lower() if isinstance(value, bool) else str(value)
 
 
 def read_toml(path: str | Path, error: type[Exception] | None = None) -> dict[str, Any]:

@@ -13,7 +13,7 @@ import os
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_all_start_methods, get_context
 from pathlib import Path
 
@@ -61,6 +61,24 @@ class ConvertOptions:
             raise UsageError(f"executor must be one of {EXECUTORS}, got {self.executor!r}")
         if self.workers < 1:
             raise UsageError("workers must be >= 1")
+        if self.uses_icp:  # one set of ICP settings: the configuration's [icp], then --icp pairs over it
+            config = self.config.with_icp(self.source.icp)
+            object.__setattr__(self, "config", config)
+            object.__setattr__(self, "source", replace(self.source, icp=config.icp.changes()))
+
+    @property
+    def uses_icp(self) -> bool:
+        """Whether the poses are estimated by ICP (``--poses icp``)."""
+        return self.source.poses == "icp"
+
+    @property
+    def pose_source(self) -> str:
+        """Where the shards' poses come from (their ``pose_source`` attribute): log, identity or icp."""
+        return "log" if self.source.poses == "auto" else self.source.poses
+
+    def config_digest(self) -> str:
+        """The configuration digest a shard records: with ICP poses, the ICP settings are part of it."""
+        return self.config.digest(icp=self.uses_icp)
 
 
 @dataclass
@@ -333,11 +351,10 @@ def convert_log(
     builder = GridBuilder(options.config)
     path = shard_path(options.output, log.name)
     frames: Iterator[Frame] = posed_frames(log, on_error)
-    pose_source = "log" if options.source.poses == "auto" else options.source.poses
     attrs = {
-        "pose_source": pose_source,
+        "pose_source": options.pose_source,
         "source_identity": json.dumps(log.identity(), sort_keys=True),
-        "config_digest": options.config.digest(),
+        "config_digest": options.config_digest(),
         "store_measurements": options.store_measurements,
         "source_options": json.dumps(asdict(options.source), sort_keys=True, default=str),
     }
@@ -386,7 +403,8 @@ def shard_path(output: Path, log_name: str) -> Path:
 
 
 def is_up_to_date(log: LogSource, options: ConvertOptions, manifest: dict) -> bool:
-    """Whether ``log`` already has a complete shard from the same source content and configuration."""
+    """Whether ``log`` already has a complete shard from the same source content, configuration (with ICP
+    poses, the same ICP settings) and pose source."""
     path = shard_path(options.output, log.name)
     if not path.is_file():
         return False
@@ -394,7 +412,9 @@ def is_up_to_date(log: LogSource, options: ConvertOptions, manifest: dict) -> bo
         attrs = Shard(path).attrs
     except (GridgenError, OSError):
         return False
-    if attrs.get("config_digest") != options.config.digest():
+    if attrs.get("config_digest") != options.config_digest():
+        return False
+    if attrs.get("pose_source", "log") != options.pose_source:  # shards of --poses lidar-odometry reconvert
         return False
     if attrs.get("source_identity") != json.dumps(log.identity(), sort_keys=True):
         return False

@@ -1,5 +1,6 @@
-"""ICP: sensor poses estimated by scan-to-scan registration (``--poses lidar-odometry``), for logs that record
-none. The conversion (and the export of a log's sweeps) applies it through :func:`posed_frames`.
+"""ICP: sensor poses estimated by scan-to-scan registration (``--poses icp``), for logs that record none.
+The conversion (and the export of a log's sweeps) applies it through :func:`posed_frames`; its settings,
+:class:`IcpSettings`, are the ``[icp]`` section of the grid configuration (``gridgen.config``).
 
 ``estimate_poses(frames)`` registers each sweep onto the previous one (point-to-plane ICP, coarse to
 fine, seeded with a constant-velocity guess) and chains the relative motions, so that the first
@@ -11,69 +12,17 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
 
 import numba
 import numpy as np
 
-from gridgen.errors import FrameError, FrameErrorHandler, UsageError, raise_error
+from gridgen.config import GridConfig, IcpSettings
+from gridgen.errors import FrameError, FrameErrorHandler, raise_error
 from gridgen.frame import Frame
 from gridgen.sources.base import LogSource
 
 _KEY_OFFSET = 1 << 20  # cell indices in [-2^20, 2^20) pack into one int64
 _KEY_BASE = 1 << 21
-
-
-@dataclass(frozen=True)
-class IcpSettings:
-    """Knobs of the scan-to-scan registration (defaults suit 10 Hz automotive sweeps).
-
-    Attributes:
-        voxel_m: voxel size of the downsampled source sweep (the target uses half of it).
-        min_range_m / max_range_m: points outside this range from the sensor are ignored.
-        normal_radius_m: neighbourhood radius of the target's normal estimates.
-        stages: (max correspondence distance m, iterations) pairs, coarse to fine.
-        min_correspondences: fewer matched points than this means the registration failed.
-        max_lost_sweeps: after this many unregistered sweeps in a row (or at once when the last good
-            sweep is too sparse to register against) the latest sweep becomes the new reference.
-        backend: ``auto`` (open3d when installed), ``open3d`` or ``numpy``.
-    """
-
-    voxel_m: float = 0.5
-    min_range_m: float = 2.5
-    max_range_m: float = 80.0
-    normal_radius_m: float = 1.0
-    stages: tuple[tuple[float, int], ...] = ((2.0, 10), (1.0, 10), (0.5, 20))
-    min_correspondences: int = 100
-    max_lost_sweeps: int = 3
-    backend: str = "auto"
-
-    def __post_init__(self) -> None:
-        if self.backend not in ("auto", "open3d", "numpy"):
-            raise UsageError(f"backend must be auto, open3d or numpy, got {self.backend!r}")
-        if self.voxel_m <= 0 or self.normal_radius_m <= 0 or not self.stages:
-            raise UsageError("voxel_m and normal_radius_m must be > 0 and stages non-empty")
-
-    @classmethod
-    def from_settings(cls, settings: dict[str, object]) -> IcpSettings:
-        """The defaults with ``settings`` (``SourceOptions.icp``, ``--icp KEY=VALUE``) applied, each value
-        coerced like a configuration value; an unknown key is a usage error naming the known ones."""
-        from gridgen.config import coerce_value
-
-        known = {f.name: f for f in dataclasses.fields(cls)}
-        updates: dict[str, object] = {}
-        for key, value in settings.items():
-            if key not in known:
-                raise UsageError(f"--icp {key}: unknown ICP setting (known: {', '.join(known)})")
-            if key == "stages":
-                pairs = value if not isinstance(value, str) else [p.split(":") for p in value.split(",")]
-                try:
-                    updates[key] = tuple((float(d), int(n)) for d, n in pairs)  # type: ignore[union-attr]
-                except (TypeError, ValueError):
-                    raise UsageError(f"--icp stages: expected DIST:ITERATIONS,..., got {value!r}") from None
-            else:
-                updates[key] = coerce_value(f"--icp {key}", value, getattr(cls(), key), UsageError)
-        return cls(**updates)  # type: ignore[arg-type]
 
 
 def have_open3d() -> bool:
@@ -92,7 +41,7 @@ def estimate_poses(
 
     A sweep that cannot be registered (too few correspondences) goes to ``on_error`` and is
     dropped; the next sweep is then registered against the last good one. The conversion applies it
-    through :func:`posed_frames` when ``poses="lidar-odometry"``.
+    through :func:`posed_frames` when ``poses="icp"``.
     """
     return _estimate(frames, settings or IcpSettings(), on_error)
 
@@ -114,7 +63,7 @@ def _estimate(frames: Iterable[Frame], settings: IcpSettings, on_error: FrameErr
                 if matched < settings.min_correspondences:
                     raise FrameError(
                         frame.source,
-                        f"lidar odometry lost track: only {matched} correspondences",
+                        f"ICP lost track: only {matched} correspondences",
                         frame=frame.index,
                     )
             except FrameError as err:
@@ -406,10 +355,15 @@ def _register_open3d(
     return transform, matched
 
 
+def icp_settings(pairs: Iterable[tuple[str, object]]) -> IcpSettings:
+    """The defaults with ``--icp KEY=VALUE`` pairs (``SourceOptions.icp``) applied, coerced like a file's."""
+    return GridConfig().with_icp(pairs).icp
+
+
 def posed_frames(log: LogSource, on_error: FrameErrorHandler = raise_error) -> Iterator[Frame]:
-    """A log's checked sweeps with the poses the conversion uses: the log's own, or with
-    ``poses="lidar-odometry"`` an ICP estimate under the log's ``icp`` settings (checked after it)."""
-    if log.options.poses != "lidar-odometry":
+    """A log's checked sweeps with the poses the conversion uses: the log's own, or with ``poses="icp"``
+    an ICP estimate under the log's ``icp`` settings (checked after it)."""
+    if log.options.poses != "icp":
         return log.frames(on_error)
-    settings = IcpSettings.from_settings(dict(log.options.icp))
+    settings = icp_settings(log.options.icp)
     return log.checked(estimate_poses(log.read_frames(on_error), settings, on_error), on_error)

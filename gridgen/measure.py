@@ -73,6 +73,38 @@ def select_params(config: GridConfig, rings: int = 0) -> SelectParams:
     )
 
 
+class CellParams(NamedTuple):
+    """What the per-cell kernels (``ego_footprint``, ``label_cells``) read of the configuration, built once
+    (:func:`cell_params`): the cell size, the footprint box in the sensor frame (``footprint_x_min`` to
+    ``footprint_x_max`` along x, ``footprint_half_width`` either side), whether ego cells are marked, and
+    the masses of occupied, free and ego cells."""
+
+    resolution: float
+    footprint_x_min: float
+    footprint_x_max: float
+    footprint_half_width: float
+    use_ego: bool
+    mass_occupied: float
+    mass_free: float
+    mass_ego: float
+
+
+def cell_params(config: GridConfig) -> CellParams:
+    """The per-cell kernels' parameters of ``config``: ``ego.footprint_*`` (not the drop box ``ego.box_*``),
+    ``ego.footprint`` and ``masses``."""
+    e, m = config.ego, config.masses
+    return CellParams(
+        float(config.grid.resolution_m),
+        float(e.footprint_x_min_m),
+        float(e.footprint_x_max_m),
+        float(e.footprint_half_width_m),
+        bool(e.footprint),
+        float(m.occupied),
+        float(m.free),
+        float(m.ego),
+    )
+
+
 @numba.njit(cache=True, nogil=True, inline="always")
 def _mark_strided(
     flat: np.ndarray,
@@ -298,18 +330,12 @@ def _occupy(u: int, v: int, occupied: np.ndarray) -> None:
 
 
 @numba.njit(cache=True, nogil=True)
-def ego_footprint(
-    grid_from_sensor: np.ndarray,
-    resolution: float,
-    box_x_min: float,
-    box_x_max: float,
-    box_half_width: float,
-    ego: np.ndarray,
-) -> None:
-    """Cells whose centre lies in the closed ego box (sensor x/y, heading of the sensor in the grid frame).
-
-    A centre within FOOTPRINT_TOLERANCE_M of an edge counts as inside.
+def ego_footprint(grid_from_sensor: np.ndarray, params: CellParams, ego: np.ndarray) -> None:
+    """Cells whose centre lies in the closed footprint box (sensor x/y, heading of the sensor in the grid
+    frame). A centre within FOOTPRINT_TOLERANCE_M of an edge counts as inside.
     """
+    resolution, x_min, x_max = params.resolution, params.footprint_x_min, params.footprint_x_max
+    half_width = params.footprint_half_width
     h, w = ego.shape
     yaw = math.atan2(grid_from_sensor[1, 0], grid_from_sensor[0, 0])
     c = math.cos(yaw)
@@ -323,7 +349,7 @@ def ego_footprint(
             sx = c * x + s * y
             sy = -s * x + c * y
             tol = FOOTPRINT_TOLERANCE_M
-            ego[i, j] = box_x_min - tol <= sx <= box_x_max + tol and abs(sy) <= box_half_width + tol
+            ego[i, j] = x_min - tol <= sx <= x_max + tol and abs(sy) <= half_width + tol
 
 
 @numba.njit(cache=True, nogil=True)
@@ -331,15 +357,14 @@ def label_cells(
     occupied: np.ndarray,
     free: np.ndarray,
     ego: np.ndarray,
-    use_ego: bool,
-    mass_occupied: float,
-    mass_free: float,
-    mass_ego: float,
+    params: CellParams,
     labels: np.ndarray,
     m_o: np.ndarray,
     m_f: np.ndarray,
 ) -> None:
     """Label each cell (ego > occupied > free > unknown) and give it that label's masses."""
+    use_ego, mass_ego = params.use_ego, params.mass_ego
+    mass_occupied, mass_free = params.mass_occupied, params.mass_free
     h, w = labels.shape
     for i in range(h):
         for j in range(w):
@@ -372,6 +397,7 @@ class MeasurementBuilder:
         self.ground = GroundRemover(config.ground)
         self._params = select_params(config)
         self._params_mrf = select_params(config, self.ground.rings)
+        self._cells = cell_params(config)
         self.reference_ground = (
             ReferenceGroundSelector(config) if config.ground.method == "mrf_reference" else None
         )
@@ -431,27 +457,9 @@ class MeasurementBuilder:
         else:
             samples = cfg.free_space.samples_per_cell
             free_space_sampled(t[0, 3], t[1, 3], res, samples, self.occupied, self.free)
-        if cfg.ego.footprint:
-            ego_footprint(
-                t,
-                res,
-                cfg.ego.footprint_x_min_m,
-                cfg.ego.footprint_x_max_m,
-                cfg.ego.footprint_half_width_m,
-                self.ego,
-            )
-        label_cells(
-            self.occupied,
-            self.free,
-            self.ego,
-            cfg.ego.footprint,
-            cfg.masses.occupied,
-            cfg.masses.free,
-            cfg.masses.ego,
-            self.labels,
-            self.m_o,
-            self.m_f,
-        )
+        if self._cells.use_ego:
+            ego_footprint(t, self._cells, self.ego)
+        label_cells(self.occupied, self.free, self.ego, self._cells, self.labels, self.m_o, self.m_f)
         return self.labels, self.m_o, self.m_f
 
     def _select(self, points: np.ndarray, t: np.ndarray, mrf: bool) -> int:

@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 from conftest import drive_dirs
 from gridgen.cli import app
 from gridgen.shards import Shard, find_shards
+from gridgen.sources.base import SourceOptions
 
 runner = CliRunner()
 SMALL = ["--set", "grid.size=64"]
@@ -179,30 +180,55 @@ def test_convert_refuses_bad_arguments(synth_kitti_root, tmp_path):
     assert "nowhere: no such file" in run("convert", tmp_path / "nowhere", "-o", tmp_path, code=1).output
 
 
-def test_convert_lidar_odometry_poses(kitti_copy, tmp_path):
+def test_convert_icp_poses(kitti_copy, tmp_path):
+    """--poses icp estimates the poses; the [icp] of --config and --icp (over the file) reach the ICP the
+    conversion runs, and a shard made with other ICP settings is not up to date."""
     drive = drive_dirs(kitti_copy)[0]
     shutil.rmtree(drive / "oxts")
     for extra in sorted((drive / "velodyne_points" / "data").glob("*.bin"))[5:]:
         extra.unlink()
     out = tmp_path / "out"
-    run("convert", drive, "-o", out, *SMALL, "--poses", "lidar-odometry", "-q")
+    run("convert", drive, "-o", out, *SMALL, "--poses", "icp", "-q")
     shard = Shard(find_shards(out)[0])
-    assert shard.attrs["pose_source"] == "lidar-odometry"
+    assert shard.attrs["pose_source"] == "icp"
     assert np.linalg.norm(shard.poses[-1, :3, 3] - shard.poses[0, :3, 3]) > 1.0  # the car moved
-    # --icp reaches the ICP the conversion runs: a voxel too coarse to register changes the poses
-    coarse = tmp_path / "coarse"
-    icp = ["--icp", "voxel_m=4.0", "--icp", "stages=8:5", "--icp", "min_correspondences=100000"]
-    run("convert", drive, "-o", coarse, *SMALL, "--poses", "lidar-odometry", *icp, "-q")
-    assert json.loads(Shard(find_shards(coarse)[0]).attrs["source_options"])["icp"][0] == ["voxel_m", "4.0"]
-    assert not np.allclose(Shard(find_shards(coarse)[0]).poses, shard.poses)
+    assert "0 converted, 1 up to date" in run("convert", drive, "-o", out, *SMALL, "--poses", "icp").output
+    # a voxel too coarse to register changes the poses: from the file, then with --icp over it
+    grid = tmp_path / "grid.toml"
+    grid.write_text("[icp]\nvoxel_m = 4.0\nstages = [[8.0, 5]]\nmin_correspondences = 7\n")
+    coarse = ["--config", grid, "--poses", "icp"]
+    text = run("convert", drive, "-o", out, *SMALL, *coarse, "--icp", "min_correspondences=100000").output
+    assert "1 converted, 0 up to date" in text  # other ICP settings: reconverted
+    recorded = dict(json.loads(Shard(find_shards(out)[0]).attrs["source_options"])["icp"])
+    assert recorded == {"voxel_m": "4.0", "stages": "8.0:5", "min_correspondences": "100000"}
+    assert not np.allclose(Shard(find_shards(out)[0]).poses, shard.poses)
+    again = run("convert", drive, "-o", out, *SMALL, *coarse, "--set", "icp.min_correspondences=100000")
+    assert "0 converted, 1 up to date" in again.output  # the same settings, given another way
+
+
+def test_convert_lidar_odometry_is_the_old_name_of_icp(synth_kitti_root, tmp_path):
+    """--poses lidar-odometry still works, with a one-line notice, and is the same as --poses icp."""
+    result = runner.invoke(
+        app,
+        ["convert", str(synth_kitti_root), "-o", str(tmp_path), "--poses", "lidar-odometry", "--icp", "x"],
+    )
+    assert result.exit_code == 2  # refused only for the bad --icp, after the notice
+    assert "note: --poses lidar-odometry is now called --poses icp" in result.output
+    assert "--icp 'x': expected KEY=VALUE" in result.output
+    assert (
+        SourceOptions(poses="lidar-odometry").poses == "icp"
+    )  # as shards written before the rename record it
 
 
 def test_convert_refuses_options_that_would_do_nothing(synth_kitti_root, tmp_path):
     """An ICP setting without ICP, or a format's option for logs of other formats, is refused (exit 2)."""
     cases = {
-        ("--icp", "voxel_m=0.3"): "--icp settings are only used with --poses lidar-odometry",
-        ("--poses", "lidar-odometry", "--icp", "voxel=0.3"): "--icp voxel: unknown ICP setting",
-        ("--poses", "lidar-odometry", "--icp", "voxel_m"): "--icp 'voxel_m': expected KEY=VALUE",
+        ("--icp", "voxel_m=0.3"): "--icp settings are only used with --poses icp",
+        ("--set", "icp.voxel_m=0.3"): "--set icp.*: ICP settings are only used with --poses icp",
+        ("--poses", "icp", "--icp", "voxel=0.3"): "--icp voxel=0.3: unknown field icp.voxel (known: voxel_m",
+        ("--poses", "icp", "--icp", "voxel_m"): "--icp 'voxel_m': expected KEY=VALUE",
+        ("--poses", "icp", "--icp", "stages=2:x"): "--icp stages=2:x: icp.stages[0][1] must be an integer",
+        ("--poses", "icp", "--icp", "backend=gpu"): "--icp backend=gpu: icp.backend must be one of",
         ("--lidar", "TOP"): "--lidar: not used by the formats read here (kitti-raw)",
         ("--topic", "/points", "--returns", "both"): "--returns, --topic: not used by the formats read here",
     }
@@ -239,6 +265,9 @@ def test_config_command(tmp_path):
     path.write_text(text)
     assert run("config", "-c", path).output == text
     assert "aging.alpha" in run("config", "-s", "aging.alpha=2", code=2).output
+    assert "[icp]" in text and "stages = [[2.0, 10], [1.0, 10], [0.5, 20]]" in text  # ICP's settings too
+    icp = json.loads(run("config", "--json", "-c", path, "--set", "icp.stages=3:7").output)["icp"]
+    assert icp["stages"] == [[3.0, 7]] and icp["voxel_m"] == 0.5
 
 
 def test_formats_command():

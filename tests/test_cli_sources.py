@@ -34,7 +34,7 @@ def mcap_log(tmp_path_factory):
     return synthesize_mcap(tmp_path_factory.mktemp("mcap"), drives=1, frames=4, seed=2)[0]
 
 
-def test_topic_odometry_topic_and_fixed_frame(mcap_log, tmp_path):
+def test_topic_odom_topic_and_fixed_frame(mcap_log, tmp_path):
     run("convert", mcap_log, "-o", tmp_path / "tf", *SMALL)
     run(
         "convert",
@@ -44,7 +44,7 @@ def test_topic_odometry_topic_and_fixed_frame(mcap_log, tmp_path):
         *SMALL,
         "--topic",
         "/velodyne_points",
-        "--odometry-topic",
+        "--odom-topic",
         "/odom",
         "--fixed-frame",
         "odom",
@@ -57,6 +57,8 @@ def test_topic_odometry_topic_and_fixed_frame(mcap_log, tmp_path):
     np.testing.assert_allclose(by_tf.poses, by_odom.poses, atol=1e-3)  # tf and odometry agree
     moved = np.linalg.norm(by_odom.poses[-1, :3, 3] - by_odom.poses[0, :3, 3])
     assert moved > 1.0
+    run("convert", mcap_log, "-o", tmp_path / "old", *SMALL, "--odometry-topic", "/odom")  # the old spelling
+    assert json.loads(_only_shard(tmp_path / "old").attrs["source_options"])["odometry_topic"] == "/odom"
 
 
 def test_unknown_topic_and_frame_are_named(mcap_log, tmp_path):

@@ -63,3 +63,37 @@ def test_bad_file_names_the_file(tmp_path):
 def test_digest_changes_with_any_field():
     base = GridConfig()
     assert base.digest() != base.with_overrides({"masses.occupied": 0.9}).digest()
+
+
+def test_icp_settings_are_a_section_outside_the_digest_unless_asked():
+    """[icp] is printed, read back and coerced like any section; it changes the digest of ICP conversions
+    only, so every configuration without ICP keeps the digest it had before the section existed."""
+    base = GridConfig()
+    assert base.digest() == "ec1355a84e0591c0"  # the default digest of the shards already written
+    assert "[icp]" in base.to_toml() and '"icp"' not in base.to_json() and '"icp"' in base.to_json(icp=True)
+    coarse = base.with_overrides({"icp.voxel_m": "1", "icp.stages": "4:5,2:10"})
+    assert coarse.icp.voxel_m == 1.0 and coarse.icp.stages == ((4.0, 5), (2.0, 10))
+    assert coarse.digest() == base.digest() and coarse.digest(icp=True) != base.digest(icp=True)
+    assert coarse.icp.changes() == (("voxel_m", "1.0"), ("stages", "4.0:5,2.0:10"))
+    assert base.with_icp(coarse.icp.changes()) == coarse  # what a shard records reads back the same
+
+
+def test_icp_file_values_and_flag_pairs_share_one_coercion(tmp_path):
+    path = tmp_path / "grid.toml"
+    path.write_text('[icp]\nstages = [[3.0, 4], [1, 8]]\nbackend = "numpy"\n')
+    from_file = load_config(path)
+    assert from_file.icp.stages == ((3.0, 4), (1.0, 8)) and from_file.icp.backend == "numpy"
+    assert from_file.with_icp([("stages", "3:4,1:8")]) == from_file  # the flag's form, the same value
+    assert from_file.with_icp([("backend", "auto")]).icp.backend == "auto"  # the flag over the file
+    cases = {
+        "[icp]\nstages = [[3.0, 4.5]]\n": r"icp\.stages\[0\]\[1\] must be an integer",
+        "[icp]\nstages = [[3.0]]\n": r"icp\.stages\[0\] must be 2 values",
+        "[icp]\nstages = []\n": r"icp\.stages must not be empty",
+        "[icp]\nvoxel_m = 0\n": r"icp\.voxel_m must be > 0",
+    }
+    for text, message in cases.items():
+        path.write_text(text)
+        with pytest.raises(ConfigError, match=message):
+            load_config(path)
+    with pytest.raises(ConfigError, match=r"--icp voxel=1: unknown field icp\.voxel"):
+        GridConfig().with_icp([("voxel", "1")])

@@ -302,9 +302,9 @@ def test_icp_odometry_on_real_sweeps_matches_ground_truth() -> None:
 
 
 @pytest.mark.realdata
-def test_lidar_odometry_option_replaces_poses() -> None:
+def test_icp_option_replaces_poses() -> None:
     seq = real_sequence() / "sequences" / "00"
-    frames = list(posed_frames(KittiOdometrySource(seq, SourceOptions(poses="lidar-odometry"))))
+    frames = list(posed_frames(KittiOdometrySource(seq, SourceOptions(poses="icp"))))
     assert len(frames) == 6 and np.array_equal(frames[0].sensor_pose, np.eye(4))
     assert 0.5 < frames[5].sensor_pose[0, 3] / 5 < 1.0  # forward motion per sweep
 

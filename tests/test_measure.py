@@ -16,8 +16,12 @@ from gridgen.measure import (
     FREE,
     OCCUPIED,
     UNKNOWN,
+    CellParams,
     MeasurementBuilder,
     SelectParams,
+    cell_params,
+    ego_footprint,
+    label_cells,
     measurement_grid,
     select_params,
     select_points,
@@ -415,3 +419,59 @@ def test_selection_parameters_are_named_and_built_from_the_configuration():
     assert (p.box_x_min, p.min_range, p.max_z) == (-1.5, 2.5, cfg.ground.max_z_m)
     assert (p.resolution, p.cells) == (cfg.grid.resolution_m, cfg.grid.size)
     assert p._fields.index("box_x_min") < p._fields.index("box_x_max")  # swapping needs a name now
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_ego_footprint_matches_reference(seed):
+    """Random footprints (unlike the drop box) under random grid poses: the kernel equals its NumPy twin."""
+    rng = np.random.default_rng(seed)
+    x_min = rng.uniform(-3.0, 0.0)
+    settings = {
+        "ego.footprint_x_min_m": x_min,
+        "ego.footprint_x_max_m": x_min + rng.uniform(0.5, 5.0),
+        "ego.footprint_half_width_m": rng.uniform(0.2, 2.0),
+        "grid.resolution_m": rng.uniform(0.1, 0.5),
+    }
+    cfg = GridConfig().with_overrides(settings)
+    t = _world_transform(rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-math.pi, math.pi))
+    ego = np.zeros((cfg.grid.size, cfg.grid.size), dtype=np.bool_)
+    ego_footprint(t, cell_params(cfg), ego)
+    want = ref.ego_footprint(t, cfg.grid.resolution_m, ego.shape, cfg.ego)
+    np.testing.assert_array_equal(ego, want)
+    assert want.any()
+
+
+@pytest.mark.parametrize("use_ego", [True, False])
+def test_label_cells_matches_reference(use_ego):
+    rng = np.random.default_rng(int(use_ego))
+    masses = {"masses.occupied": rng.uniform(), "masses.free": rng.uniform(), "masses.ego": rng.uniform()}
+    cfg = GridConfig().with_overrides({**masses, "ego.footprint": use_ego})
+    shape = (cfg.grid.size, cfg.grid.size)
+    occupied, free = (rng.random(shape) < 0.3).astype(np.uint8), (rng.random(shape) < 0.5).astype(np.uint8)
+    ego = rng.random(shape) < 0.1
+    labels, m_o, m_f = np.zeros(shape, np.uint8), np.zeros(shape, np.float32), np.zeros(shape, np.float32)
+    label_cells(occupied, free, ego, cell_params(cfg), labels, m_o, m_f)
+    want_labels, want_o, want_f = ref.label_cells(occupied, free, ego, use_ego, cfg.masses)
+    np.testing.assert_array_equal(labels, want_labels)
+    np.testing.assert_allclose(m_o, want_o, atol=1e-7)
+    np.testing.assert_allclose(m_f, want_f, atol=1e-7)
+
+
+def test_cell_parameters_are_named_and_built_from_the_configuration():
+    """The footprint takes ego.footprint_* (not the drop box), the labels the masses, each by its name."""
+    settings = {"ego.footprint_x_min_m": -0.5, "ego.footprint_half_width_m": 0.9, "masses.free": 0.6}
+    cfg = GridConfig().with_overrides({**settings, "ego.footprint": False})
+    p = cell_params(cfg)
+    assert isinstance(p, CellParams) and p.resolution == cfg.grid.resolution_m
+    assert (p.footprint_x_min, p.footprint_x_max, p.footprint_half_width) == (
+        -0.5,
+        cfg.ego.footprint_x_max_m,
+        0.9,
+    )
+    assert p.footprint_x_min != cfg.ego.box_x_min_m
+    assert (p.use_ego, p.mass_occupied, p.mass_free, p.mass_ego) == (
+        False,
+        cfg.masses.occupied,
+        0.6,
+        cfg.masses.ego,
+    )

@@ -68,7 +68,7 @@ def test_open3d_and_numpy_icp_agree_on_real_sweeps() -> None:
     assert drift < 0.05  # over 5 sweeps (~3.6 m)
 
 
-def test_convert_lidar_odometry_uses_open3d_and_matches_the_numpy_fallback(tmp_path, monkeypatch) -> None:
+def test_convert_icp_uses_open3d_and_matches_the_numpy_fallback(tmp_path, monkeypatch) -> None:
     require_open3d()
     seq = sequence()
     calls = {"open3d": 0}
@@ -81,12 +81,12 @@ def test_convert_lidar_odometry_uses_open3d_and_matches_the_numpy_fallback(tmp_p
     runner = CliRunner()
 
     def convert(out: Path) -> np.ndarray:
-        args = ["convert", str(seq), "--output", str(out), "--poses", "lidar-odometry", "--quiet"]
+        args = ["convert", str(seq), "--output", str(out), "--poses", "icp", "--quiet"]
         result = runner.invoke(app, args)
         assert result.exit_code == 0, result.output
         (shard,) = sorted(out.glob("*.h5"))
         with Shard(shard) as s:
-            assert s.attrs["pose_source"] == "lidar-odometry" and len(s) == 6
+            assert s.attrs["pose_source"] == "icp" and len(s) == 6
             return s.poses
 
     with monkeypatch.context() as patch:

@@ -372,8 +372,8 @@ def test_fuzz_pcd_and_ply_only_raise_frame_errors(tmp_path: Path, noise: bytes, 
                 assert points.ndim == 2 and points.shape[1] in (3, 4) and np.isfinite(points[:, :3]).all()
 
 
-def test_folder_without_poses_gets_lidar_odometry(tmp_path: Path) -> None:
-    """A PCD folder with no pose file: ``poses='lidar-odometry'`` recovers the sensor's known motion."""
+def test_folder_without_poses_gets_icp_poses(tmp_path: Path) -> None:
+    """A PCD folder with no pose file: ``poses='icp'`` recovers the sensor's known motion."""
     rng = np.random.default_rng(0)
     ground = np.c_[rng.uniform(-25, 25, (5000, 2)), np.full(5000, -1.7)]
     wall_y = np.c_[rng.uniform(-25, 25, 2500), np.full(2500, 10.0), rng.uniform(-1.7, 3, 2500)]
@@ -386,7 +386,7 @@ def test_folder_without_poses_gets_lidar_odometry(tmp_path: Path) -> None:
         local = world - [0.7 * k, 0.05 * k, 0.0]  # pure translation along +x
         pts = np.c_[local, np.ones(len(local))].astype(np.float32)
         (folder / f"{k:06d}.pcd").write_bytes(pcd_bytes(pts, "binary", extra_pad=False))
-    opts = SourceOptions(poses="lidar-odometry", allow_nominal_time=True)
+    opts = SourceOptions(poses="icp", allow_nominal_time=True)
     frames = list(posed_frames(PointCloudFolderSource(folder, opts)))  # the conversion's ICP
     assert len(frames) == 3
     for k, frame in enumerate(frames):

@@ -208,7 +208,7 @@ def test_log_without_poses_needs_an_explicit_choice(tmp_path):
     text = str(err.value)
     assert str(path) in text and "has no poses" in text
     assert "/velodyne_points (sensor_msgs/msg/PointCloud2, 3 msgs)" in text
-    assert "--poses identity" in text and "--odometry-topic" in text and "--poses lidar-odometry" in text
+    assert "--poses identity" in text and "--odom-topic" in text and "--poses icp" in text
     got = list(McapSource(path, SourceOptions(poses="identity")).frames())
     assert len(got) == 3 and all(np.array_equal(g.sensor_pose, np.eye(4)) for g in got)
 
@@ -331,14 +331,14 @@ def test_mcap_schema_without_definition_uses_the_standard_types(tmp_path):
         assert log.topics()["/other"].msgtype == "my_msgs/msg/Cloud"
 
 
-def test_lidar_odometry_poses_replace_the_logs(tmp_path):
+def test_icp_poses_replace_the_logs(tmp_path):
     from gridgen.synth.drive import simulate_drive
     from gridgen.synth.lidar import LidarModel
 
     coarse = LidarModel(elevations_deg=tuple(np.linspace(2.0, -24.9, 16)), azimuth_steps=360)
     frames = list(simulate_drive(3, 6, lidar=coarse))
     path = write_mcap(frames, tmp_path / "log.mcap", include={"/velodyne_points"})  # no poses in the log
-    got = list(posed_frames(McapSource(path, SourceOptions(poses="lidar-odometry"))))
+    got = list(posed_frames(McapSource(path, SourceOptions(poses="icp"))))
     assert len(got) == 6
     np.testing.assert_array_equal(got[0].sensor_pose, np.eye(4))
     for g, f in zip(got, frames, strict=True):

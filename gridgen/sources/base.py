@@ -13,7 +13,10 @@ import numpy as np
 from gridgen.errors import FrameError, FrameErrorHandler, UsageError, raise_error
 from gridgen.frame import Frame
 
-POSE_MODES = ("auto", "identity", "lidar-odometry")
+POSE_MODES = ("auto", "identity", "icp")
+OLD_POSE_NAMES = {
+    "lidar-odometry": "icp"
+}  # deprecated spellings (shards written before the rename record them)
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 MAX_TRANSLATION_M = 1e8  # 100,000 km: far beyond any map, still exact in whole grid cells
 ROTATION_TOLERANCE = 1e-2
@@ -74,17 +77,18 @@ class SourceOptions:
 
     Attributes:
         poses: ``auto`` uses the log's own poses and refuses a log that has none; ``identity`` uses the
-            identity pose for every sweep; ``lidar-odometry`` estimates poses by ICP (open3d extra).
+            identity pose for every sweep; ``icp`` estimates poses by ICP (``gridgen.icp``; faster with the
+            open3d extra). The old name ``lidar-odometry`` is read as ``icp``.
         nominal_rate_hz: sweep rate assumed when a log has no timestamps (only with ``allow_nominal_time``).
         allow_nominal_time: accept a log without timestamps and number its sweeps at ``nominal_rate_hz``.
         pointcloud_topic: ROS/MCAP topic of the sweeps (auto-detected when None).
-        odometry_topic: ROS/MCAP ``nav_msgs/Odometry`` topic for poses (tf is used when None).
+        odometry_topic: ROS/MCAP ``nav_msgs/Odometry`` topic for poses, ``--odom-topic`` (tf when None).
         fixed_frame: tf frame the poses are expressed in (auto-detected when None).
         lidars: Waymo lidar names to merge (all five when empty).
         returns: Waymo range-image returns: ``first`` or ``both``.
         pose_file: KITTI-format pose file for point-cloud folders (PCD/PLY).
-        icp: ``gridgen.icp.IcpSettings`` fields for ``poses="lidar-odometry"`` (``--icp KEY=VALUE``); an
-            ICP setting with any other pose mode is refused, since it would do nothing.
+        icp: ``IcpSettings`` fields (``[icp]`` of the grid configuration) for ``poses="icp"`` as
+            ``--icp KEY=VALUE`` pairs; with any other pose mode an ICP setting is refused (it does nothing).
     """
 
     poses: str = "auto"
@@ -99,8 +103,9 @@ class SourceOptions:
     icp: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self) -> None:
-        if self.icp and self.poses != "lidar-odometry":
-            raise UsageError("--icp settings are only used with --poses lidar-odometry")
+        object.__setattr__(self, "poses", OLD_POSE_NAMES.get(self.poses, self.poses))
+        if self.icp and self.poses != "icp":
+            raise UsageError("--icp settings are only used with --poses icp")
         if self.poses not in POSE_MODES:
             raise UsageError(f"poses must be one of {POSE_MODES}, got {self.poses!r}")
         if self.returns not in ("first", "both"):
@@ -113,7 +118,7 @@ OPTION_FLAGS = {
     "nominal_rate_hz": "--nominal-rate",
     "allow_nominal_time": "--nominal-rate",
     "pointcloud_topic": "--topic",
-    "odometry_topic": "--odometry-topic",
+    "odometry_topic": "--odom-topic",
     "fixed_frame": "--fixed-frame",
     "lidars": "--lidar",
     "returns": "--returns",
@@ -199,7 +204,7 @@ class LogSource(ABC):
 
     def frames(self, on_error: FrameErrorHandler = raise_error) -> Iterator[Frame]:
         """Sweeps in time order, each checked (time, pose). The poses are the log's own: with
-        ``poses="lidar-odometry"`` the conversion estimates them by ICP (``gridgen.icp.posed_frames``)."""
+        ``poses="icp"`` the conversion estimates them by ICP (``gridgen.icp.posed_frames``)."""
         return self.checked(self.read_frames(on_error), on_error)
 
     def checked(self, frames: Iterator[Frame], on_error: FrameErrorHandler) -> Iterator[Frame]:

@@ -59,6 +59,7 @@ class KittiOdometrySource(LogSource):
     uses_options = ("nominal_rate_hz", "allow_nominal_time", "pose_file")
 
     format = "kitti-odometry"
+    pattern = "*"  # a sequence (``sequences/NN``) is any folder that detect() recognises
 
     @classmethod
     def detect(cls, path: Path) -> bool:
@@ -68,21 +69,6 @@ class KittiOdometrySource(LogSource):
         if not velodyne.is_dir() or not ((path / "times.txt").is_file() or (path / "calib.txt").is_file()):
             return False
         return any(p.suffix == ".bin" for p in velodyne.iterdir())
-
-    @classmethod
-    def find(cls, root: Path) -> list[Path]:
-        """The sequence itself, or every ``sequences/NN`` of a dataset root or of a ``sequences/`` folder."""
-        root = Path(root)
-        if not root.is_dir():
-            return []
-        if cls.detect(root):
-            return [root]
-        for base in (root / "sequences", root):
-            if base.is_dir():
-                found = sorted(p for p in base.iterdir() if p.is_dir() and cls.detect(p))
-                if found:
-                    return found
-        return []
 
     @property
     def sweeps(self) -> list[Path]:
@@ -104,14 +90,14 @@ class KittiOdometrySource(LogSource):
 
     def _poses(self) -> list[np.ndarray | str] | None:
         """Per-sweep velodyne poses (or problems), or None when the identity is used for every sweep."""
-        if self.options.poses in ("identity", "lidar-odometry"):
+        if self.options.poses in ("identity", "icp"):
             return None
         pose_path = self.pose_file()
         if not pose_path.is_file():
             raise ReaderError(
                 pose_path,
                 "no ground-truth poses for this sequence (only sequences 00-10 have them); "
-                "pass --pose-file, or --poses identity or --poses lidar-odometry",
+                "pass --pose-file, or --poses identity or --poses icp",
             )
         tr = read_calib_tr(self.path / "calib.txt")
         return [p if isinstance(p, str) else velodyne_poses(p, tr) for p in read_pose_file(pose_path)]

@@ -121,6 +121,7 @@ class KittiRawDrive(LogSource):
     uses_options = ("nominal_rate_hz", "allow_nominal_time")
 
     format = "kitti-raw"
+    pattern = "*"  # a drive is any folder holding velodyne_points/data, whatever its name
 
     def __init__(self, path: Path, options=None) -> None:
         super().__init__(path, options)
@@ -135,20 +136,13 @@ class KittiRawDrive(LogSource):
             raise ReaderError(
                 self.path,
                 "drive has no oxts/ folder, so it has no poses; download the drive's oxts data, or pass "
-                "--poses identity (no ego-motion) or --poses lidar-odometry (ICP estimate)",
+                "--poses identity (no ego-motion) or --poses icp (ICP estimate)",
             )
 
     @classmethod
     def detect(cls, path: Path) -> bool:
+        """A folder holding ``velodyne_points/data``."""
         return (path / "velodyne_points" / "data").is_dir()
-
-    @classmethod
-    def find(cls, root: Path) -> list[Path]:
-        if root.is_file():
-            return []
-        if cls.detect(root):
-            return [root]
-        return sorted(p.parent.parent for p in root.rglob("velodyne_points/data") if p.is_dir())
 
     def __len__(self) -> int:
         return len(self._bins)

@@ -458,8 +458,7 @@ class PointCloudFolderSource(LogSource):
         if not pose_path.is_file():
             raise ReaderError(
                 pose_path,
-                "no pose file; pass --pose-file (KITTI format), or --poses identity "
-                "or --poses lidar-odometry",
+                "no pose file; pass --pose-file (KITTI format), or --poses identity or --poses icp",
             )
         return read_pose_file(pose_path)
 

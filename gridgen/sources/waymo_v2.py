@@ -119,6 +119,7 @@ class WaymoV2Source(LogSource):
     uses_options = ("lidars", "returns")
 
     format = "waymo-v2"
+    pattern = "*.parquet"
 
     @classmethod
     def detect(cls, path: Path) -> bool:
@@ -133,18 +134,16 @@ class WaymoV2Source(LogSource):
 
     @classmethod
     def find(cls, root: Path) -> list[Path]:
-        """Every segment at or below ``root`` (a dataset root, a component folder or a component file)."""
+        """Every segment at or below ``root`` (a dataset root, a component folder or a component file).
+
+        Its own, on top of the default: a file or folder of another component names the ``lidar`` files
+        beside it, which no pattern below ``root`` reaches."""
         root = Path(root)
-        if root.is_file():
-            if root.suffix != ".parquet" or root.parent.name not in COMPONENTS:
-                return []
-            lidar = root.parent.parent / "lidar" / root.name
-            return [lidar] if cls.detect(lidar) else []
-        if not root.is_dir():
-            return []
-        if root.name in COMPONENTS:
+        if root.is_dir() and root.name in COMPONENTS:
             return sorted({p for f in root.glob("*.parquet") for p in cls.find(f)})
-        return sorted(p for p in root.rglob("*.parquet") if cls.detect(p))
+        if root.is_file() and root.parent.name in COMPONENTS:
+            root = root.parent.parent / "lidar" / root.name
+        return super().find(root)
 
     @property
     def segment(self) -> str:
@@ -197,9 +196,7 @@ class WaymoV2Source(LogSource):
         calibrations = read_lidar_calibration(calib_path)
         pose_path = self.component("vehicle_pose")
         if self.options.poses == "auto" and not pose_path.is_file():
-            raise ReaderError(
-                pose_path, "no vehicle_pose component; pass --poses identity or --poses lidar-odometry"
-            )
+            raise ReaderError(pose_path, "no vehicle_pose component; pass --poses identity or --poses icp")
         # the frame poses also serve to undo the TOP lidar's rolling shutter, whatever the pose mode
         vehicle_poses = read_vehicle_poses(pose_path) if pose_path.is_file() else {}
         reading = _SegmentReading(
