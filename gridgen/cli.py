@@ -13,7 +13,9 @@ from enum import Enum
 from pathlib import Path
 from typing import Annotated
 
+import click
 import typer
+import typer.core
 
 from gridgen import __version__
 from gridgen.config import GridConfig, load_config
@@ -25,7 +27,53 @@ EXIT_CODES_HELP = (
     "line on stderr."
 )
 
+PLUGIN_GROUP = "gridgen.commands"
+"""Entry-point group of commands other installed packages add (``gridgen stream``, from pipelines)."""
+
+
+class _PluginGroup(typer.core.TyperGroup):
+    """gridgen's commands plus those of the ``gridgen.commands`` entry points, each loaded only when asked
+    for (so importing gridgen never imports a plugin's package)."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return [*super().list_commands(ctx), *sorted(set(_plugins()) - set(self.commands))]
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        command = super().get_command(ctx, name)
+        if command is None and name in _plugins():
+            command = _load_plugin(name, _plugins()[name])
+        return command
+
+
+def _plugins() -> dict[str, object]:
+    from importlib.metadata import entry_points
+
+    return {ep.name: ep for ep in entry_points(group=PLUGIN_GROUP)}
+
+
+def _load_plugin(name: str, entry: object) -> click.Command:
+    """The plugin's click command, or one that says in one line why it cannot be loaded."""
+    try:
+        command = entry.load()  # type: ignore[attr-defined]
+    except Exception as exc:  # noqa: BLE001 - a broken or missing plugin package is one line, not a traceback
+        message = f"gridgen {name} cannot be loaded ({type_and_line(exc)}); pip install -e '.[torch]'"
+
+        @click.command(
+            name,
+            help=f"(unavailable: {type_and_line(exc)})",
+            context_settings={"ignore_unknown_options": True},
+        )
+        @click.argument("args", nargs=-1, type=click.UNPROCESSED)
+        def unavailable(args: tuple[str, ...]) -> None:
+            typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+            raise typer.Exit(1)
+
+        return unavailable
+    return command
+
+
 app = typer.Typer(
+    cls=_PluginGroup,
     name="gridgen",
     help="Turn LiDAR logs into evidential (Dempster-Shafer) occupancy-grid shards.",
     epilog=EXIT_CODES_HELP,

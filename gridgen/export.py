@@ -277,8 +277,9 @@ def _find_log(shard: Shard, roots: Sequence[str | Path]) -> Any:
     raise ExportError(f"--points {where}: no {fmt} log named {shard.log_name!r} (the source of {shard.path})")
 
 
-class _Writer:
-    """The channels of one export and the helpers that build Foxglove messages."""
+class FoxgloveWriter:
+    """The channels of one Foxglove context and the helpers that build its messages (``gridgen export``
+    writes them to an MCAP file; ``gridgen stream`` to a file and/or a live WebSocket server)."""
 
     def __init__(self, foxglove: Any, context: Any, summary: ExportSummary) -> None:
         self.fg = foxglove
@@ -288,6 +289,7 @@ class _Writer:
         self.channels: dict[str, Any] = {}
 
     def log(self, kind: str, topic: str, message: Any, t_ns: int) -> None:
+        """Log ``message`` on ``topic`` (a channel of Foxglove schema ``kind``, created on first use)."""
         channel = self.channels.get(topic)
         if channel is None:
             channel = getattr(self.fg.channels, f"{kind}Channel")(topic, context=self.context)
@@ -296,10 +298,44 @@ class _Writer:
         self.summary.topics[topic] = self.summary.topics.get(topic, 0) + 1
 
     def close(self) -> None:
+        """Close every channel."""
         for channel in self.channels.values():
             channel.close()
 
+    def grid_frame(
+        self,
+        prefix: str,
+        frames: tuple[str, str],
+        t_ns: int,
+        pose: np.ndarray,
+        masses: np.ndarray,
+        res: float,
+    ) -> None:
+        """One frame's ``/tf`` (``frames`` = (world, grid)) and its ``/grid/m_o``, ``/grid/m_f``, ``/grid/p``
+        from float (2, H, W) ``masses``."""
+        world, grid = frames
+        translation, rotation = self.rigid(pose)
+        transform = self.msg.FrameTransform(
+            timestamp=self.stamp(t_ns),
+            parent_frame_id=world,
+            child_frame_id=grid,
+            translation=translation,
+            rotation=rotation,
+        )
+        self.log("FrameTransform", f"{prefix}/tf", transform, t_ns)
+        values = {"m_o": masses[0], "m_f": masses[1], "p": pignistic(masses[0], masses[1])}
+        for name in GRID_TOPICS:
+            self.log(
+                "Grid", f"{prefix}/grid/{name}", self.grid(t_ns, grid, res, [name], [values[name]]), t_ns
+            )
+
+    def prediction(self, topic: str, t_ns: int, grid: str, res: float, masses: np.ndarray) -> None:
+        """A predicted float (2, H, W) grid on ``topic``, fields ``p``, ``m_o``, ``m_f``."""
+        values = [pignistic(masses[0], masses[1]), masses[0], masses[1]]
+        self.log("Grid", topic, self.grid(t_ns, grid, res, PREDICTION_FIELDS, values), t_ns)
+
     def stamp(self, t_ns: int) -> Any:
+        """A Foxglove timestamp."""
         return self.msg.Timestamp(int(t_ns) // 1_000_000_000, int(t_ns) % 1_000_000_000)
 
     def rigid(self, matrix: np.ndarray) -> tuple[Any, Any]:
@@ -312,12 +348,14 @@ class _Writer:
         )
 
     def pose(self, matrix: np.ndarray) -> Any:
+        """A 4×4 rigid transform as a Foxglove Pose."""
         position, orientation = self.rigid(matrix)
         return self.msg.Pose(position=position, orientation=orientation)
 
     def grid(
         self, t_ns: int, frame_id: str, res: float, names: Sequence[str], values: Sequence[np.ndarray]
     ) -> Any:
+        """A ``foxglove.Grid`` of (H, W) ``values`` (one field each) centred on frame ``frame_id``."""
         h, w = values[0].shape
         corner = np.eye(4)
         corner[:2, 3] = (-h / 2 * res, -w / 2 * res)
@@ -338,6 +376,7 @@ class _Writer:
         )
 
     def boxes(self, t_ns: int, frame_id: str, rows: np.ndarray, rgba: tuple[float, ...]) -> Any:
+        """A ``foxglove.SceneUpdate`` replacing every cube by those of box table ``rows``."""
         msg = self.msg
         colour = msg.Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
         entities = []
@@ -366,6 +405,7 @@ class _Writer:
         return msg.SceneUpdate(deletions=[deletion], entities=entities)
 
     def points(self, t_ns: int, frame_id: str, cloud: np.ndarray, placement: np.ndarray) -> Any:
+        """A ``foxglove.PointCloud`` of (N, ≥ 3) ``cloud`` placed by ``placement`` in ``frame_id``."""
         msg = self.msg
         columns = min(cloud.shape[1], 4)
         names = ("x", "y", "z", "intensity")[:columns]
@@ -391,7 +431,7 @@ def _write(
     from gridgen import __version__
 
     context = foxglove.Context()
-    writer = _Writer(foxglove, context, summary)
+    writer = FoxgloveWriter(foxglove, context, summary)
     try:
         mcap = foxglove.open_mcap(tmp, allow_overwrite=True, context=context)
     except Exception as exc:  # noqa: BLE001 - the SDK raises its own error types for I/O failures
@@ -428,7 +468,7 @@ def _sweeps(item: _Input) -> Iterator[Any]:
     return posed_frames(item.log, on_error=lambda error: None)
 
 
-def _write_shard(writer: _Writer, item: _Input, progress: Callable[[int], object] | None) -> None:
+def _write_shard(writer: FoxgloveWriter, item: _Input, progress: Callable[[int], object] | None) -> None:
     shard, prefix = item.shard, item.prefix
     frame_prefix = prefix.lstrip("/") + "/" if prefix else ""
     world, grid = f"{frame_prefix}world", f"{frame_prefix}grid"
@@ -439,19 +479,9 @@ def _write_shard(writer: _Writer, item: _Input, progress: Callable[[int], object
     sweeps = _sweeps(item) if item.log is not None else None
     for k in range(len(shard)):
         t = int(times[k])
-        translation, rotation = writer.rigid(poses[k])
-        transform = writer.msg.FrameTransform(
-            timestamp=writer.stamp(t),
-            parent_frame_id=world,
-            child_frame_id=grid,
-            translation=translation,
-            rotation=rotation,
+        writer.grid_frame(
+            prefix, (world, grid), t, poses[k], dequantize_masses(shard.masses(k, k + 1)[0]), res
         )
-        writer.log("FrameTransform", f"{prefix}/tf", transform, t)
-        m = dequantize_masses(shard.masses(k, k + 1)[0])
-        values = {"m_o": m[0], "m_f": m[1], "p": pignistic(m[0], m[1])}
-        for name in GRID_TOPICS:
-            writer.log("Grid", f"{prefix}/grid/{name}", writer.grid(t, grid, res, [name], [values[name]]), t)
         if len(boxes):
             rows = boxes[frame_of_box == k]
             moving = rows["moving"].astype(bool)
@@ -491,7 +521,9 @@ def _next_sweep(sweeps: Iterator[Any], t_ns: int, item: _Input, k: int) -> Any:
     return sweep
 
 
-def _write_predictions(writer: _Writer, pred: _Prediction, prefix: str, grid: str, until: int | None) -> None:
+def _write_predictions(
+    writer: FoxgloveWriter, pred: _Prediction, prefix: str, grid: str, until: int | None
+) -> None:
     """Write the prediction frames stamped at or before ``until`` (all the rest when None), in time order."""
     res = float(pred.shard.attrs["resolution_m"])
     while pred.next < len(pred.order):
@@ -499,8 +531,6 @@ def _write_predictions(writer: _Writer, pred: _Prediction, prefix: str, grid: st
         t = int(pred.times[o])
         if until is not None and t > until:
             return
-        m = dequantize_masses(pred.shard.masses(o, o + 1)[0])
-        values = [pignistic(m[0], m[1]), m[0], m[1]]
         topic = f"{prefix}/prediction/{pred.model}/h{o % pred.horizon + 1:02d}"
-        writer.log("Grid", topic, writer.grid(t, grid, res, PREDICTION_FIELDS, values), t)
+        writer.prediction(topic, t, grid, res, dequantize_masses(pred.shard.masses(o, o + 1)[0]))
         pred.next += 1

@@ -1,7 +1,9 @@
 """Non-learned predictors, scored exactly like the learned models: what a user would do instead.
 
 All three keep the zoo's contract (``model(frames, n_context)``: prediction t uses only frames
-< min(t, n_context); prediction 0 is the vacuous all-unknown grid) and have no parameters.
+< min(t, n_context); prediction 0 is the vacuous all-unknown grid) and have no parameters. ``persistence``
+and ``flow`` also run one grid at a time (``models.stepping``); ``ego_persistence`` cannot, since it reads
+the poses of the frames it predicts, and refuses with ``NotSteppable``.
 
 ``persistence``
     The last context frame, held for every future frame ("nothing moves", including the ego vehicle).
@@ -14,11 +16,14 @@ All three keep the zoo's contract (``model(frames, n_context)``: prediction t us
     Classic motion extrapolation: dense Farnebäck optical flow (OpenCV) between consecutive context
     frames of the pignistic grid, averaged over the context, and the last context frame moved by k
     times that flow for the k-th predicted frame (nearest cell; cells moved in from outside are unknown).
+    Stepping, it keeps the last ``window`` grids taken in (10 by default) and extrapolates after every one:
+    forward's extrapolation for contexts of up to ``window`` frames, the flow of the last ``window`` frames
+    for longer ones.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -26,6 +31,13 @@ import torch.nn as nn
 
 from models._registry import register_model
 from models.convlstm import check_frames
+from models.stepping import NotSteppable
+
+
+class HeldState(NamedTuple):
+    """Persistence between steps: the grid it holds."""
+
+    prediction: torch.Tensor
 
 
 class Persistence(nn.Module):
@@ -41,6 +53,15 @@ class Persistence(nn.Module):
         if n_context == 0:
             out.zero_()
         return out
+
+    def begin(self, like: torch.Tensor) -> HeldState:
+        """Prediction 0: the all-unknown grid."""
+        return HeldState(torch.zeros_like(like))
+
+    def step(self, frame: torch.Tensor | None, state: HeldState) -> tuple[torch.Tensor, HeldState]:
+        """Hold ``frame`` (None: keep holding the last one)."""
+        held = state.prediction if frame is None else frame.clone()
+        return held, HeldState(held)
 
 
 def warp_nearest(grid: torch.Tensor, rel: torch.Tensor, resolution_m: float) -> torch.Tensor:
@@ -88,6 +109,27 @@ class EgoPersistence(nn.Module):
             out[:, t] = warp_nearest(frames[:, src], rel, resolution_m)
         return out
 
+    def begin(self, like: torch.Tensor) -> Any:
+        """Refused: it needs the poses of the frames it predicts, which no online predictor has."""
+        raise NotSteppable(ONLINE_REFUSAL)
+
+    def step(self, frame: torch.Tensor | None, state: Any) -> tuple[torch.Tensor, Any]:
+        """Refused, as ``begin``."""
+        raise NotSteppable(ONLINE_REFUSAL)
+
+
+ONLINE_REFUSAL = "ego_persistence cannot predict online: it reads the poses of the frames it predicts"
+
+
+class FlowState(NamedTuple):
+    """Optical flow between steps: the grids taken in (at most ``window``), the flow of them once the
+    rollout starts, how many steps it has extrapolated, and its pending prediction."""
+
+    context: tuple[torch.Tensor, ...]
+    flow: torch.Tensor | None  # (B, H, W, 2)
+    ahead: int
+    prediction: torch.Tensor
+
 
 def pignistic_u8(masses: np.ndarray) -> np.ndarray:
     """(2, H, W) masses → P = m_O + ½(1 − m_O − m_F) as an 8-bit image (what OpenCV's flow reads)."""
@@ -117,9 +159,13 @@ class OpticalFlow(nn.Module):
         iterations: int = 3,
         poly_n: int = 5,
         poly_sigma: float = 1.2,
+        window: int = 10,
     ) -> None:
         super().__init__()
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
         self.params = (pyr_scale, levels, winsize, iterations, poly_n, poly_sigma, 0)
+        self.window = window
 
     def context_flow(self, context: np.ndarray) -> np.ndarray:
         """(T_c, 2, H, W) context masses → (H, W, 2) flow per frame in cells, as OpenCV (dx = column)."""
@@ -159,6 +205,31 @@ class OpticalFlow(nn.Module):
                 else:
                     out[b, t] = self.extrapolate(host[b, n_context - 1], flow, t - n_context + 1)
         return torch.from_numpy(out).to(frames.device, frames.dtype)
+
+    def begin(self, like: torch.Tensor) -> FlowState:
+        """Prediction 0: the all-unknown grid; no context yet."""
+        return FlowState((), None, 0, torch.zeros_like(like))
+
+    def step(self, frame: torch.Tensor | None, state: FlowState) -> tuple[torch.Tensor, FlowState]:
+        """Take in ``frame`` (None: one more step past the last grid taken in) and predict the last grid
+        taken in moved by k times the mean flow of the grids taken in, for the k-th step past it.
+
+        ``forward`` instead predicts the previous frame inside the context (predictions there are not
+        scored), so stepping gives its predictions from ``n_context`` on, and ``carry`` gives every one.
+        """
+        if frame is not None:
+            state = FlowState((*state.context, frame.detach())[-self.window :], None, 0, state.prediction)
+        if not state.context:
+            return state.prediction, state
+        last = state.context[-1]
+        host = torch.stack(state.context, dim=1).float().cpu().numpy()  # (B, T_c, 2, H, W)
+        flow = state.flow
+        if flow is None:
+            flow = torch.from_numpy(np.stack([self.context_flow(h) for h in host]))
+        ahead = state.ahead + 1
+        out = np.stack([self.extrapolate(h[-1], f, ahead) for h, f in zip(host, flow.numpy(), strict=True)])
+        moved = torch.from_numpy(out).to(last.device, last.dtype)
+        return moved, FlowState(state.context, flow, ahead, moved)
 
 
 @register_model(baseline=True, plot_style=("black", None))

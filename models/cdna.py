@@ -36,8 +36,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from models._registry import register_model
-from models.convlstm import check_frames, recurrent_cell, rollout, upgrade_legacy_state
+from models.convlstm import check_frames, recurrent_cell, upgrade_legacy_state
 from models.layers import ConvLSTMCell, EvidentialHead, LSTMState, check_head
+from models.stepping import OneStepPredictor, unroll
 
 
 def apply_kernels(previous: torch.Tensor, kernels: torch.Tensor) -> torch.Tensor:
@@ -61,7 +62,7 @@ def _norm(channels: int) -> nn.GroupNorm:
     return nn.GroupNorm(1, channels)  # layer norm over (C, H, W) with per-channel scale and shift
 
 
-class CDNA(nn.Module):
+class CDNA(OneStepPredictor, nn.Module):
     """CDNA grid predictor: ConvLSTM encoder–decoder emitting advection kernels and masks."""
 
     def __init__(
@@ -146,7 +147,7 @@ class CDNA(nn.Module):
         kernels = torch.softmax(logits, dim=-1).view(-1, self.num_kernels, self.kernel_size, self.kernel_size)
         return kernels, masks, new, enc6
 
-    def step(
+    def advance(
         self, previous: torch.Tensor, state: list[LSTMState] | None
     ) -> tuple[torch.Tensor, list[LSTMState]]:
         """Predict the next grid as a masked composite of moved copies of ``previous``."""
@@ -159,7 +160,7 @@ class CDNA(nn.Module):
     def forward(self, frames: torch.Tensor, n_context: int) -> torch.Tensor:
         """(B, T, C, H, W) grids in [0, 1] -> (B, T, C, H, W) one-step-ahead predictions in [0, 1]."""
         check_frames(frames, n_context, self.in_channels)
-        return rollout(self.step, frames, n_context)
+        return unroll(self, frames, n_context)
 
 
 CDNA_SMALL = [8, 8, 16, 16, 32, 16, 8]

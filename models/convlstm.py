@@ -1,6 +1,7 @@
 """ConvLSTM encoder–forecaster baseline (Shi et al. 2015) and the recurrent plumbing the baselines share.
 
-Every baseline here is a one-frame-ahead recurrent predictor driven by ``rollout``: step ``t`` reads
+Every baseline here is a one-frame-ahead recurrent predictor (``advance``, behind the zoo's step API
+``models.stepping.OneStepPredictor``; ``forward`` is ``models.stepping.unroll``): step ``t`` reads
 input ``t - 1`` and emits prediction ``t``. Input ``t - 1`` is ground-truth frame ``t - 1`` while
 ``t - 1 < n_context`` and the model's own prediction ``t - 1`` afterwards, so from frame ``n_context``
 on the model's previous prediction replaces the input. Step 0 reads an all-zero frame (m_O = m_F = 0,
@@ -28,6 +29,7 @@ import torch.nn.functional as F
 
 from models._registry import register_model
 from models.layers import ConvLSTMCell, EvidentialHead, GlobalMotion, LSTMState, check_head, check_motion
+from models.stepping import Advancing, OneStepPredictor, unroll
 
 State = TypeVar("State")
 
@@ -41,20 +43,13 @@ def check_frames(frames: torch.Tensor, n_context: int, channels: int) -> None:
 
 
 def rollout(
-    step: Callable[[torch.Tensor, State | None], tuple[torch.Tensor, State]],
+    advance: Callable[[torch.Tensor, State | None], tuple[torch.Tensor, State]],
     frames: torch.Tensor,
     n_context: int,
 ) -> torch.Tensor:
-    """Unroll a one-step predictor: teacher-forced on frames < n_context, then fed its own output."""
-    state: State | None = None
-    previous = torch.zeros_like(frames[:, 0])
-    predictions = []
-    for t in range(frames.shape[1]):
-        if t > 0:
-            previous = frames[:, t - 1] if t - 1 < n_context else predictions[t - 1]
-        prediction, state = step(previous, state)
-        predictions.append(prediction.to(frames.dtype))
-    return torch.stack(predictions, dim=1)
+    """Unroll a one-step function ``advance(previous, state | None)``: teacher-forced on frames < n_context,
+    then fed its own output (``models.stepping.unroll`` of it)."""
+    return unroll(Advancing(advance), frames, n_context)
 
 
 LEGACY_GATE_ROWS = (0, 1, 3, 2)
@@ -87,7 +82,7 @@ def recurrent_cell(in_channels: int, hidden: int, kernel_size: int, forget_bias:
     return cell
 
 
-class ConvLSTM(nn.Module):
+class ConvLSTM(OneStepPredictor, nn.Module):
     """Encoder–forecaster ConvLSTM stack: the plain recurrent baseline for grid prediction."""
 
     def __init__(
@@ -128,7 +123,7 @@ class ConvLSTM(nn.Module):
             else nn.Conv2d(out_widths[-1], in_channels, 1)
         )
 
-    def step(self, x: torch.Tensor, state: list[LSTMState] | None) -> tuple[torch.Tensor, list[LSTMState]]:
+    def advance(self, x: torch.Tensor, state: list[LSTMState] | None) -> tuple[torch.Tensor, list[LSTMState]]:
         """Predict the next grid from grid ``x`` and the per-layer states (None: zeros)."""
         if x.shape[-2] % self.factor or x.shape[-1] % self.factor:
             raise ValueError(f"grid size {tuple(x.shape[-2:])} must be divisible by {self.factor}")
@@ -151,7 +146,7 @@ class ConvLSTM(nn.Module):
     def forward(self, frames: torch.Tensor, n_context: int) -> torch.Tensor:
         """(B, T, C, H, W) grids in [0, 1] -> (B, T, C, H, W) one-step-ahead predictions in (0, 1)."""
         check_frames(frames, n_context, self.in_channels)
-        return rollout(self.step, frames, n_context)
+        return unroll(self, frames, n_context)
 
 
 @register_model(

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from functools import partial
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn as nn
@@ -42,10 +42,22 @@ from torch import Tensor
 from models._registry import register_model
 from models.attention import SAAConvLSTMCell, TAAConvLSTMCell
 from models.layers import ConvLSTMCell, EvidentialHead, GlobalMotion, check_head, check_motion
+from models.stepping import unroll
 
 DEFAULT_STACKS = (2, 48, 96, 192)
 """The paper's stack sizes (channels of A_0 … A_3; R_l defaults to the same)."""
 CHANNELS_LAST_MIN_CELLS = 32 * 32  # plain layers at least this large run channels-last (faster on CPU)
+
+
+class PredNetState(NamedTuple):
+    """PredNet between steps: per-layer cell states R_l, errors E_l of the last grid taken in, the pending
+    prediction Â_0 and the one before it (PredNet's own target A_0 past the context)."""
+
+    cells: tuple[Any, ...]
+    errors: tuple[Tensor, ...]
+    prediction: Tensor
+    previous: Tensor | None
+
 
 CellFactory = Callable[[int, int, int, tuple[int, int]], nn.Module]
 """(in_channels, hidden_channels, kernel_size, (H, W)) → a cell with ``zero_state`` and ``forward``."""
@@ -160,9 +172,9 @@ class PredNet(nn.Module):
 
         ``errors[:, t, l]`` is the mean of E_l^t over channels and cells, the quantity of the "t+1"
         error-mode loss; it compares against the frames while t < n_context and against the model's
-        own previous prediction afterwards.
+        own previous prediction afterwards. Runs on the step API (``begin``/``step``).
         """
-        b, steps, channels, height, width = frames.shape
+        _, steps, channels, height, width = frames.shape
         if channels != self.stack_sizes[0] or (height, width) != self.input_size:
             raise ValueError(
                 f"expected frames (B, T, {self.stack_sizes[0]}, {self.input_size[0]}, {self.input_size[1]}), "
@@ -170,62 +182,94 @@ class PredNet(nn.Module):
             )
         if not 1 <= n_context <= steps:
             raise ValueError(f"n_context must be in 1 … T = {steps}, got {n_context}")
-        sizes = [(height >> layer, width >> layer) for layer in range(self.n_layers)]
-        layouts = self.formats
-        states = [
-            cell.zero_state(b, *size, like=frames) for cell, size in zip(self.cells, sizes, strict=True)
-        ]
-        states = [
-            s if f is torch.contiguous_format else type(s)(*(t.contiguous(memory_format=f) for t in s))
-            for s, f in zip(states, layouts, strict=True)
-        ]
-        errors = [
-            frames.new_zeros(b, 2 * a, *size).contiguous(memory_format=f)
-            for a, size, f in zip(self.stack_sizes, sizes, layouts, strict=True)
-        ]
-        predictions: list[Tensor] = []
-        mean_errors: list[Tensor] = []
-        for t in range(steps):
-            for layer in reversed(range(self.n_layers)):
-                x = errors[layer]
-                if layer < self.n_layers - 1:
-                    up = F.interpolate(states[layer + 1].h, scale_factor=2.0, mode="nearest")
-                    up = up.contiguous(memory_format=layouts[layer])
-                    x = torch.cat([x, up], dim=1)
-                states[layer] = self.cells[layer](x, states[layer])
-            target = frames[:, t].contiguous(memory_format=layouts[0]) if t < n_context else predictions[-1]
-            for layer in range(self.n_layers):
-                if layer == 0 and self.head == "evidential":
-                    last = self._last_grid(frames, predictions, t, n_context)
-                    moved = (
-                        None if self.motion is None else GlobalMotion.warp(last, self.motion(states[-1].h))
-                    )
-                    ahat = self.ahat_convs[0](states[0].h, last, moved)
-                    ahat = ahat.to(target.dtype).contiguous(memory_format=layouts[0])
-                else:
-                    ahat = F.relu(self.ahat_convs[layer](states[layer].h))
-                if layer == 0:
-                    ahat = ahat.clamp(max=self.pixel_max)
-                    predictions.append(ahat)
-                    if t == steps - 1 and not return_errors:
-                        break  # the last errors would only feed a step that never comes
-                errors[layer] = F.relu(torch.cat([target - ahat, ahat - target], dim=1))
-                if layer < self.n_layers - 1:
-                    target = F.max_pool2d(F.relu(self.a_convs[layer](errors[layer])), 2)
-                    target = target.contiguous(memory_format=layouts[layer + 1])
-            if return_errors:
-                mean_errors.append(torch.stack([e.mean(dim=(1, 2, 3)) for e in errors], dim=1))
-        out = torch.stack(predictions, dim=1).contiguous()
-        if return_errors:
-            return out, torch.stack(mean_errors, dim=1)
-        return out
+        if not return_errors:
+            return unroll(self, frames, n_context)
+        state = self.begin(frames[:, 0])
+        predictions, mean_errors = [state.prediction], []
+        for t in range(1, steps + 1):
+            frame = frames[:, t - 1] if t - 1 < n_context else None
+            state = self._observe(frame, state)  # E^{t-1}
+            mean_errors.append(torch.stack([e.mean(dim=(1, 2, 3)) for e in state.errors], dim=1))
+            if t < steps:
+                state = self._predict(frame, state)
+                predictions.append(state.prediction)
+        return torch.stack(predictions, dim=1).contiguous(), torch.stack(mean_errors, dim=1)
 
-    @staticmethod
-    def _last_grid(frames: Tensor, predictions: list[Tensor], t: int, n_context: int) -> Tensor:
-        """The latest grid known before step t: frame t − 1 in context, else prediction t − 1 (0: vacuous)."""
-        if t == 0:
-            return torch.zeros_like(frames[:, 0])
-        return frames[:, t - 1] if t - 1 < n_context else predictions[t - 1]
+    def _check_grid(self, shape: tuple[int, ...], what: str) -> None:
+        channels, height, width = shape[-3:]
+        if channels != self.stack_sizes[0] or (height, width) != self.input_size:
+            raise ValueError(
+                f"expected {what}{self.stack_sizes[0]}, {self.input_size[0]}, {self.input_size[1]}), "
+                f"got {tuple(shape)}"
+            )
+
+    def begin(self, like: Tensor) -> PredNetState:
+        """Zero states and errors for a batch of (B, C, H, W) grids like ``like``; predicts Â_0."""
+        if like.dim() != 4:
+            raise ValueError(f"begin takes one (B, C, H, W) grid, got {tuple(like.shape)}")
+        self._check_grid(like.shape, "grids (B, ")
+        b, _, height, width = like.shape
+        sizes = [(height >> layer, width >> layer) for layer in range(self.n_layers)]
+        cells = []
+        for cell, size, layout in zip(self.cells, sizes, self.formats, strict=True):
+            s = cell.zero_state(b, *size, like=like)
+            if layout is not torch.contiguous_format:
+                s = type(s)(*(t.contiguous(memory_format=layout) for t in s))
+            cells.append(s)
+        errors = tuple(
+            like.new_zeros(b, 2 * a, *size).contiguous(memory_format=f)
+            for a, size, f in zip(self.stack_sizes, sizes, self.formats, strict=True)
+        )
+        return self._predict(torch.zeros_like(like), PredNetState(tuple(cells), errors, None, None))
+
+    def step(self, frame: Tensor | None, state: PredNetState) -> tuple[Tensor, PredNetState]:
+        """Take in grid A_0 = ``frame`` (None: Â_0 of the step before, as past the context), compute the
+        errors E_l against the pending Â_l, update R top-down and predict the next Â_0."""
+        if frame is not None:
+            self._check_grid(frame.shape, "grids (B, ")
+        state = self._predict(frame, self._observe(frame, state))
+        return state.prediction, state
+
+    def _observe(self, frame: Tensor | None, state: PredNetState) -> PredNetState:
+        """The bottom-up pass: errors E_l of the state's Â_l against the targets, A_0 = ``frame``."""
+        layouts = self.formats
+        if frame is not None:
+            target = frame.contiguous(memory_format=layouts[0])
+        elif state.previous is not None:
+            target = state.previous
+        else:
+            raise ValueError("PredNet feeds back the prediction before its last: take in a frame first")
+        errors = list(state.errors)
+        for layer in range(self.n_layers):
+            cell = state.cells[layer]
+            ahat = state.prediction if layer == 0 else F.relu(self.ahat_convs[layer](cell.h))
+            errors[layer] = F.relu(torch.cat([target - ahat, ahat - target], dim=1))
+            if layer < self.n_layers - 1:
+                target = F.max_pool2d(F.relu(self.a_convs[layer](errors[layer])), 2)
+                target = target.contiguous(memory_format=layouts[layer + 1])
+        return state._replace(errors=tuple(errors))
+
+    def _predict(self, frame: Tensor | None, state: PredNetState) -> PredNetState:
+        """The top-down pass from the state's errors, then Â_0; the last known grid is ``frame`` (None:
+        the state's own prediction), which the evidential head corrects."""
+        layouts = self.formats
+        cells = list(state.cells)
+        for layer in reversed(range(self.n_layers)):
+            x = state.errors[layer]
+            if layer < self.n_layers - 1:
+                up = F.interpolate(cells[layer + 1].h, scale_factor=2.0, mode="nearest")
+                up = up.contiguous(memory_format=layouts[layer])
+                x = torch.cat([x, up], dim=1)
+            cells[layer] = self.cells[layer](x, cells[layer])
+        last = frame if frame is not None else state.prediction
+        if self.head == "evidential":
+            moved = None if self.motion is None else GlobalMotion.warp(last, self.motion(cells[-1].h))
+            ahat = self.ahat_convs[0](cells[0].h, last, moved)
+            ahat = ahat.to(last.dtype).contiguous(memory_format=layouts[0])
+        else:
+            ahat = F.relu(self.ahat_convs[0](cells[0].h))
+        ahat = ahat.clamp(max=self.pixel_max)
+        return PredNetState(tuple(cells), state.errors, ahat, state.prediction)
 
 
 def _attention_channels(fraction: float, channels: int, name: str) -> int:

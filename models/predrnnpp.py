@@ -40,8 +40,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from models._registry import register_model
-from models.convlstm import check_frames, rollout
+from models.convlstm import check_frames
 from models.layers import EvidentialHead, GlobalMotion, check_head, check_motion
+from models.stepping import OneStepPredictor, unroll
 
 CausalState = tuple[torch.Tensor, torch.Tensor]  # (H, C) of one layer
 
@@ -127,7 +128,7 @@ class GradientHighwayUnit(nn.Module):
         return s * p + (1 - s) * z
 
 
-class PredRNNPlusPlus(nn.Module):
+class PredRNNPlusPlus(OneStepPredictor, nn.Module):
     """PredRNN++ grid predictor: patched causal-LSTM stack, GHU after the first layer, zigzag memory."""
 
     def __init__(
@@ -167,7 +168,7 @@ class PredRNNPlusPlus(nn.Module):
         else:
             self.head = nn.Conv2d(hidden[-1], patched, 1)
 
-    def step(self, x: torch.Tensor, state: tuple | None) -> tuple[torch.Tensor, tuple]:
+    def advance(self, x: torch.Tensor, state: tuple | None) -> tuple[torch.Tensor, tuple]:
         """Predict the next grid from grid ``x``; state = (per-layer (H, C), M, Z), None for zeros."""
         layers, memory, z = state if state is not None else ([None] * len(self.cells), None, None)
         h = space_to_depth(x, self.patch_size)
@@ -187,7 +188,7 @@ class PredRNNPlusPlus(nn.Module):
     def forward(self, frames: torch.Tensor, n_context: int) -> torch.Tensor:
         """(B, T, C, H, W) grids in [0, 1] -> (B, T, C, H, W) one-step-ahead predictions in (0, 1)."""
         check_frames(frames, n_context, self.in_channels)
-        return rollout(self.step, frames, n_context)
+        return unroll(self, frames, n_context)
 
 
 @register_model(

@@ -178,13 +178,25 @@ def predict(
     horizon: int = typer.Option(None, "--horizon", help="Frames predicted per window (default: the run's)."),
     stride: int = typer.Option(None, "--stride", help="Frames between window starts (default: horizon)."),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
+    online: bool = typer.Option(
+        False,
+        "--online",
+        help="Carry the model's state over the whole log (as `gridgen stream`): a rollout after every frame.",
+    ),
 ) -> None:
     """Write the model's predicted grids as a shard (see pipelines.predict for the frame layout)."""
     from pipelines.predict import predict_shard
 
     with _one_line_errors():
         path = predict_shard(
-            checkpoint, input, out, n_context=n_context, horizon=horizon, stride=stride, device=device
+            checkpoint,
+            input,
+            out,
+            n_context=n_context,
+            horizon=horizon,
+            stride=stride,
+            device=device,
+            online=online,
         )
     typer.echo(f"wrote {path}")
 

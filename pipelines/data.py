@@ -186,14 +186,9 @@ class GridSequences(Dataset):
         i, start = (int(v) for v in self._index[idx])
         shard = self._shard(i)
         stop = start + self.window
-        masses = shard.masses(start, stop)
-        if self.pool > 1:
-            masses = coarsen(masses, self.pool)
-        if self.crop:
-            lo = (masses.shape[-1] - self.crop) // 2
-            masses = masses[..., lo : lo + self.crop, lo : lo + self.crop]
+        masses = model_masses(shard.masses(start, stop), self.pool, self.crop)
         item: dict[str, Any] = {
-            "frames": torch.from_numpy(dequantize_masses(np.ascontiguousarray(masses))),
+            "frames": torch.from_numpy(dequantize_masses(masses)),
             "log": shard.log_name,
             "start": start,
         }
@@ -210,6 +205,17 @@ class GridSequences(Dataset):
         rows = table[(table["frame"] >= start) & (table["frame"] < stop)].copy()
         rows["frame"] -= start
         return rows
+
+
+def model_masses(masses: np.ndarray, pool: int = 1, crop: int = 0) -> np.ndarray:
+    """A shard's uint8 (…, 2, H, W) masses as a model sees them: coarsened by ``pool`` (``coarsen``), then
+    the central ``crop`` × ``crop`` cells (0: all); every path from shards to a model goes through here."""
+    if pool > 1:
+        masses = coarsen(masses, pool)
+    if crop:
+        lo = (masses.shape[-1] - crop) // 2
+        masses = masses[..., lo : lo + crop, lo : lo + crop]
+    return np.ascontiguousarray(masses)
 
 
 def coarsen(masses: np.ndarray, factor: int) -> np.ndarray:

@@ -7,6 +7,15 @@ its last context frame, i.e. of input frame s + n_context + j (which may lie bey
 the default stride = horizon the windows tile the log and consecutive output blocks cover consecutive input
 frames; stride = 1 gives a rolling prediction from every start.
 
+With ``online`` (``train-models predict --online``) the model instead carries its state over the whole log,
+one grid at a time, as ``gridgen stream`` runs it on a live sensor: teacher forced over frames 0 … t, and at
+every frame t a rollout of ``horizon`` frames from the state it reached (``models.stepping.carry``). Output
+frame t·horizon + j is then the prediction of input frame t + 1 + j made after frame t; ``window_starts`` is
+0 for every rollout (each context starts at the log's first frame) and ``context_ends`` is t. ``n_context``
+and ``stride`` do not apply.
+
+Either way the model sees a shard's grids as it saw them in training (``pipelines.data.model_masses``: the
+run's ``pool``, then its ``crop``), and the output shard's grid is that one (its size and cell size).
 Predicted masses are clipped to [0, 1] and stored like any shard: quantised to uint8 with m_F lowered
 where m_O + m_F would exceed 1. Each output frame keeps the timestamp and pose of the input frame it
 predicts; past the end of the log the timestamp is extrapolated at the log's median frame period and the
@@ -18,13 +27,18 @@ the model, its checkpoint, n_context, horizon, stride, and the arrays ``window_s
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
+import models
+from gridgen.config import GridConfig
 from gridgen.errors import UsageError
-from gridgen.shards import Shard, ShardWriter
+from gridgen.shards import Shard, ShardWriter, dequantize_masses
+from models.stepping import Stepper, predict_ahead
 from pipelines.checkpoint import load_trained, resolve_device
+from pipelines.data import model_masses
 
 
 def window_starts(n_frames: int, n_context: int, stride: int) -> np.ndarray:
@@ -43,6 +57,72 @@ def rollout(model: torch.nn.Module, context: torch.Tensor, horizon: int) -> torc
     return model(padded, n_context)[:, n_context:]
 
 
+class OnlinePredictor:
+    """A model run one grid at a time over a log: ``predictor(masses)`` takes in the next grid (a shard's
+    uint8 (2, H, W) masses, pooled and cropped as in training) and returns the next ``horizon`` grids,
+    (horizon, 2, h, w) float32 clipped to [0, 1], predicted from the state carried over every grid so far.
+    """
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        name: str,
+        horizon: int,
+        *,
+        pool: int = 1,
+        crop: int = 0,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        if horizon < 1:
+            raise UsageError(f"horizon must be >= 1, got {horizon}")
+        if name in models.names() and models.info(name).uses_poses:
+            raise UsageError(
+                f"model {name} cannot predict online: it reads the poses of the frames it predicts"
+            )
+        if not isinstance(model, Stepper):
+            raise UsageError(f"model {name} has no step API (begin/step), so it cannot predict online")
+        self.model, self.name, self.horizon = model.eval(), name, horizon
+        self.pool, self.crop = pool, crop
+        self.device = torch.device(device)
+        self.state: Any = None
+
+    def grid(self, masses: np.ndarray) -> torch.Tensor:
+        """(2, H, W) uint8 shard masses → the (1, 2, h, w) model input."""
+        grid = dequantize_masses(model_masses(masses, self.pool, self.crop))
+        return torch.from_numpy(grid)[None].to(self.device)
+
+    @torch.inference_mode()
+    def __call__(self, masses: np.ndarray) -> np.ndarray:
+        """Take in one grid; the ``horizon`` grids after it."""
+        frame = self.grid(masses)
+        if self.state is None:
+            self.state = self.model.begin(frame)
+        _, self.state = self.model.step(frame, self.state)
+        ahead = predict_ahead(self.model, self.state, self.horizon)
+        return ahead[0].float().clamp(0, 1).cpu().numpy()
+
+
+def run_settings(info: dict[str, Any]) -> tuple[int, int, int, int]:
+    """(n_context, window, pool, crop) of the run a checkpoint came from (its recorded configuration)."""
+    trained = info.get("config", {})
+    return (
+        int(trained.get("n_context", 5)),
+        int(trained.get("window", 20)),
+        int(trained.get("pool", 1)),
+        int(trained.get("crop", 0)),
+    )
+
+
+def model_grid_config(config: GridConfig, pool: int, crop: int) -> GridConfig:
+    """The grid a model with ``pool`` and ``crop`` predicts, as a configuration of its prediction shard."""
+    if pool == 1 and not crop:
+        return config
+    size = config.grid.size // pool
+    return config.with_overrides(
+        {"grid.size": crop or size, "grid.resolution_m": config.grid.resolution_m * pool}
+    )
+
+
 def predict_shard(
     checkpoint: str | Path,
     input: str | Path,
@@ -53,56 +133,89 @@ def predict_shard(
     stride: int | None = None,
     device: str = "auto",
     batch_size: int = 4,
+    online: bool = False,
 ) -> Path:
     """Write ``out``: the predictions of the model in ``checkpoint`` for shard ``input`` (layout above)."""
     blocked = next((p for p in Path(out).parents if p.is_file()), None)
     if blocked is not None:
         raise UsageError(f"--out {out}: {blocked} is a file, not a folder")
+    if online and (n_context is not None or stride is not None):
+        raise UsageError(
+            "--online carries the state over the whole log: --n-context and --stride do not apply"
+        )
     model, info = load_trained(checkpoint)
     dev = resolve_device(device)
     model.to(dev)
-    trained = info.get("config", {})
-    n_context = n_context or int(trained.get("n_context", 5))
-    horizon = horizon or int(trained.get("window", 20)) - n_context
-    stride = stride or horizon
+    trained_context, window, pool, crop = run_settings(info)
+    n_context = 1 if online else n_context or trained_context
+    horizon = horizon or window - trained_context
+    stride = 1 if online else stride or horizon
     if min(n_context, horizon, stride, batch_size) < 1:
         raise UsageError("n_context, horizon, stride and batch_size must be >= 1")
     source = Shard(input)
     n = len(source)
     if n < n_context:
         raise UsageError(f"{input}: {n} frames, fewer than n_context = {n_context}")
-    starts = window_starts(n, n_context, stride)
-    targets = (starts[:, None] + n_context + np.arange(horizon)[None, :]).reshape(-1)
+    if online:
+        predictor = OnlinePredictor(model, info["model_name"], horizon, pool=pool, crop=crop, device=dev)
+        starts = np.zeros(n, dtype=np.int64)
+        ends = np.arange(n, dtype=np.int64)
+    else:
+        starts = window_starts(n, n_context, stride)
+        ends = starts + n_context - 1
+    targets = (ends[:, None] + 1 + np.arange(horizon)[None, :]).reshape(-1)
     times, poses = _times_and_poses(source, targets)
     attrs = {
         "prediction": True,
         "prediction_model": info["model_name"],
         "prediction_checkpoint": str(Path(info["path"]).resolve()),
-        "prediction_n_context": n_context,
+        "prediction_online": online,
         "prediction_horizon": horizon,
-        "prediction_stride": stride,
         "window_starts": starts,
+        "context_ends": ends,
         "source_frame": targets,
     }
+    if not online:
+        attrs |= {"prediction_n_context": n_context, "prediction_stride": stride}
     frame = 0
     with ShardWriter(
         out,
-        source.config,
+        model_grid_config(source.config, pool, crop),
         log_name=source.log_name,
         source_format="prediction",
         source_path=str(Path(input).resolve()),
         attrs=attrs,
     ) as writer:
-        for first in range(0, len(starts), batch_size):
-            chunk = starts[first : first + batch_size]
-            context = torch.from_numpy(np.stack([source.grids(s, s + n_context) for s in chunk])).to(dev)
-            predicted = rollout(model, context, horizon).float().clamp(0, 1).cpu().numpy()
+        if online:
+            blocks = (predictor(source.masses(t, t + 1)[0])[None] for t in range(n))
+        else:
+            blocks = _windowed(model, source, starts, n_context, horizon, batch_size, pool, crop, dev)
+        for predicted in blocks:
             for grids in predicted:
                 for m in grids:
                     writer.append(m[0], m[1], int(times[frame]), poses[frame])
                     frame += 1
     source.close()
     return Path(out)
+
+
+def _windowed(
+    model: torch.nn.Module,
+    source: Shard,
+    starts: np.ndarray,
+    n_context: int,
+    horizon: int,
+    batch_size: int,
+    pool: int,
+    crop: int,
+    dev: torch.device,
+) -> Any:
+    """(B, horizon, 2, h, w) predictions of each batch of windows."""
+    for first in range(0, len(starts), batch_size):
+        chunk = starts[first : first + batch_size]
+        masses = np.stack([model_masses(source.masses(s, s + n_context), pool, crop) for s in chunk])
+        context = torch.from_numpy(dequantize_masses(masses)).to(dev)
+        yield rollout(model, context, horizon).float().clamp(0, 1).cpu().numpy()
 
 
 def _times_and_poses(source: Shard, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,93 @@
+"""``gridgen stream``: argument parsing only (the work is in ``pipelines.stream``).
+
+The ``gridgen`` command finds this through the ``gridgen.commands`` entry-point group (pyproject.toml), so
+gridgen itself never imports torch or pipelines; importing this module imports neither torch nor models.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from gridgen.errors import GridgenError, one_line_errors
+
+TORCH_HINT = "gridgen stream needs the torch extra: pip install -e '.[torch]'"
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+
+
+@app.command()
+def stream(
+    log: Annotated[Path, typer.Argument(help="A ROS bag, MCAP file or KITTI drive (any `gridgen formats`).")],
+    checkpoint: Annotated[
+        Path, typer.Option("--checkpoint", help="Run folder, .pt checkpoint or model.safetensors.")
+    ],
+    rate: Annotated[
+        float,
+        typer.Option(
+            "--rate", help="Replay speed: 1.0 the recorded rate, 2.0 twice it, 0 as fast as possible."
+        ),
+    ] = 1.0,
+    horizon: Annotated[int, typer.Option("--horizon", help="Grids predicted after each sweep.")] = 15,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="MCAP file to write (.mcap).")] = None,
+    serve: Annotated[
+        bool, typer.Option("--serve", help="Serve live on a Foxglove WebSocket server.")
+    ] = False,
+    host: Annotated[
+        str, typer.Option("--host", help="Address the server listens on (loopback).")
+    ] = "127.0.0.1",
+    port: Annotated[int, typer.Option("--port", help="Port of the server (0: any free one).")] = 8765,
+    policy: Annotated[
+        str, typer.Option("--policy", help="A sweep arriving while one is processed: drop (counted) | queue.")
+    ] = "drop",
+    as_json: Annotated[bool, typer.Option("--json", help="Print the latency summary as JSON.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or summary.")] = False,
+) -> None:
+    """Replay a log sweep by sweep: update the grid, predict the next grids, publish both for Foxglove."""
+    with one_line_errors():
+        try:
+            import torch  # noqa: F401
+        except ImportError:
+            raise GridgenError(TORCH_HINT) from None
+        from tqdm.auto import tqdm
+
+        from pipelines.stream import StreamOptions
+        from pipelines.stream import stream as run_stream
+
+        options = StreamOptions(
+            rate=rate, horizon=horizon, out=out, serve=serve, host=host, port=port, policy=policy
+        )
+        bars: list = []
+
+        def start(total: int, url: str | None) -> None:
+            if url is not None and not quiet:
+                typer.echo(f"serving {url}", err=True)
+            hidden = True if quiet or as_json else None
+            bars.append(tqdm(total=total, unit="sweep", desc="stream", disable=hidden, leave=False))
+
+        try:
+            report = run_stream(log, checkpoint, options, on_start=start, on_frame=lambda: bars[0].update(1))
+        finally:
+            for bar in bars:
+                bar.close()
+    summary = report.summary()
+    if as_json:
+        typer.echo(json.dumps(summary))
+        return
+    if quiet:
+        return
+    typer.echo(
+        f"streamed {report.sweeps} sweeps of {log} with {report.model} in {report.seconds:.1f} s "
+        f"({report.dropped} dropped, {len(report.skipped)} bad)"
+    )
+    for name in ("grid_ms", "predict_ms", "end_to_end_ms"):
+        typer.echo(f"  {name:<14} p50 {summary[name]['p50']:>9.2f}   p99 {summary[name]['p99']:>9.2f}")
+    if report.out is not None:
+        typer.echo(f"wrote {report.out}")
+
+
+command = typer.main.get_command(app)
+"""The click command the ``gridgen.commands`` entry point names."""

@@ -1,0 +1,283 @@
+"""``gridgen stream`` and ``train-models predict --online``: streamed grids are ``gridgen convert``'s shard,
+online predictions are the offline online mode's frame for frame, every option of the command does what it
+says, and the live server speaks the Foxglove protocol to a real WebSocket client on 127.0.0.1."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+import sys
+import threading
+
+import numpy as np
+import pytest
+import torch
+from mcap.reader import make_reader
+from typer.testing import CliRunner
+
+import models
+from gridgen.cli import app as gridgen_app
+from gridgen.convert import ConvertOptions, convert
+from gridgen.shards import Shard, quantize_masses
+from models.layers import GATE_ORDER
+from pipelines.cli import app as train_app
+from pipelines.predict import predict_shard
+from pipelines.stream import StreamOptions, stream
+
+FRAMES = 12
+HORIZON = 3
+TINY_PREDNET = {
+    "stack_sizes": [2, 4, 8],
+    "r_stack_sizes": [4, 4, 8],
+    "a_filter_sizes": [3, 3],
+    "ahat_filter_sizes": [3, 3, 3],
+    "r_filter_sizes": [3, 3, 3],
+    "input_size": [64, 64],
+    "head": "evidential",
+    "motion": True,
+    "blend": True,
+}
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    """One synthetic KITTI drive, its shard from `gridgen convert`, and a small cpu-style checkpoint
+    (PredNet on grids pooled 2×, evidential head with motion and blend, weights perturbed so it moves)."""
+    from gridgen.synth import synthesize_kitti
+
+    root = tmp_path_factory.mktemp("stream")
+    synthesize_kitti(root / "logs", drives=1, frames=FRAMES, seed=3)
+    log = next(p for p in (root / "logs").rglob("*_drive_*_sync") if p.is_dir())
+    (result,) = convert([log], ConvertOptions(output=root / "shards"), progress=False)
+    torch.manual_seed(0)
+    model = models.build("prednet", **TINY_PREDNET)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    checkpoint = root / "run" / "best.pt"
+    checkpoint.parent.mkdir()
+    torch.save(
+        {
+            "model_name": "prednet",
+            "model_kwargs": TINY_PREDNET,
+            "model": model.state_dict(),
+            "gate_order": GATE_ORDER,
+            "config": {"n_context": 5, "window": 8, "pool": 2, "crop": 0},
+        },
+        checkpoint,
+    )
+    return {"log": log, "shard": result.shard, "run": checkpoint.parent, "root": root}
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def run_stream(drive, tmp_path, **kw):
+    sweeps = []
+    options = StreamOptions(**{"rate": 0.0, "horizon": HORIZON, "out": tmp_path / "s.mcap", **kw})
+    report = stream(drive["log"], drive["run"], options, on_sweep=sweeps.append)
+    return report, sweeps
+
+
+def test_streamed_grids_are_converts_and_predictions_the_offline_online_mode(drive, tmp_path):
+    report, sweeps = run_stream(drive, tmp_path)
+    shard = Shard(drive["shard"])
+    assert report.sweeps == len(shard) == FRAMES and report.dropped == 0
+    assert np.array_equal(np.stack([s.masses for s in sweeps]), shard.masses())
+    assert [s.t_ns for s in sweeps] == shard.timestamps_ns.tolist()
+    assert np.array_equal(np.stack([s.grid_pose for s in sweeps]), shard.poses)
+    offline = Shard(
+        predict_shard(drive["run"], drive["shard"], tmp_path / "p.h5", horizon=HORIZON, online=True)
+    )
+    assert offline.attrs["prediction_online"] and int(offline.attrs["grid_size"]) == 64
+    assert offline.attrs["source_frame"].tolist() == [
+        t + 1 + j for t in range(FRAMES) for j in range(HORIZON)
+    ]
+    stored = offline.masses().reshape(FRAMES, HORIZON, 2, 64, 64)
+    for sweep, expected in zip(sweeps, stored, strict=True):
+        online = np.stack([quantize_masses(m[0], m[1]) for m in sweep.predictions])
+        assert np.array_equal(online, expected), f"sweep {sweep.index}"
+    assert sweeps[-1].predictions.std() > 0 and not np.array_equal(
+        sweeps[1].predictions, sweeps[2].predictions
+    )
+
+
+def test_the_online_mode_is_the_windowed_forward_with_a_growing_context(drive, tmp_path):
+    """Frame for frame, carrying the state equals re-running forward over frames 0 … t (the model's own)."""
+    from pipelines.checkpoint import load_trained
+    from pipelines.data import model_masses
+    from pipelines.predict import rollout
+
+    offline = Shard(
+        predict_shard(drive["run"], drive["shard"], tmp_path / "p.h5", horizon=HORIZON, online=True)
+    )
+    model, _ = load_trained(drive["run"])
+    grids = torch.from_numpy(model_masses(Shard(drive["shard"]).masses(), 2).astype(np.float32) / 255)
+    stored = offline.masses().reshape(FRAMES, HORIZON, 2, 64, 64)
+    for t in (0, 5, FRAMES - 1):
+        expected = rollout(model, grids[None, : t + 1], HORIZON)[0].clamp(0, 1).numpy()
+        assert np.array_equal(np.stack([quantize_masses(m[0], m[1]) for m in expected]), stored[t])
+
+
+def test_the_mcap_holds_the_exports_topics(drive, tmp_path):
+    report, _ = run_stream(drive, tmp_path)
+    with open(report.out, "rb") as fh:
+        counts: dict[str, int] = {}
+        schemas = {}
+        for schema, channel, _ in make_reader(fh).iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            schemas[channel.topic] = schema.name
+    horizons = {f"/prediction/prednet/h{j:02d}" for j in range(1, HORIZON + 1)}
+    assert set(counts) == {"/tf", "/grid/m_o", "/grid/m_f", "/grid/p"} | horizons
+    assert all(n == FRAMES for n in counts.values())
+    assert schemas["/grid/p"] == "foxglove.Grid" and schemas["/tf"] == "foxglove.FrameTransform"
+
+
+@pytest.mark.parametrize("policy", ["drop", "queue"])
+def test_the_rate_and_the_policy(drive, tmp_path, policy):
+    """At 200× the recorded rate (0.5 ms between sweeps) sweeps arrive while others are processed."""
+    report, sweeps = run_stream(drive, tmp_path, rate=200.0, policy=policy)
+    assert report.sweeps + report.dropped == FRAMES
+    if policy == "drop":
+        assert report.dropped > 0 and [s.index for s in sweeps][0] == 0
+    else:
+        assert report.dropped == 0
+        waits = [s.end_to_end_ms - s.grid_ms - s.predict_ms for s in sweeps]
+        assert waits[-1] > waits[0]  # queued sweeps wait their turn, and the latency says so
+
+
+def test_the_recorded_rate_paces_the_replay(drive, tmp_path):
+    report, _ = run_stream(drive, tmp_path, rate=2.0, policy="queue")  # 11 periods of 0.1 s at 2×: 0.55 s
+    assert report.seconds >= 0.55 and report.dropped == 0 and report.sweeps == FRAMES
+
+
+def cli(*args: str):
+    return CliRunner().invoke(gridgen_app, ["stream", *args])
+
+
+def test_the_command_prints_json_and_a_summary(drive, tmp_path):
+    base = [str(drive["log"]), "--checkpoint", str(drive["run"]), "--rate", "0", "--horizon", "2"]
+    done = cli(*base, "--out", str(tmp_path / "a.mcap"), "--json")
+    assert done.exit_code == 0, done.output
+    summary = json.loads(done.stdout)
+    assert set(summary) == {"grid_ms", "predict_ms", "end_to_end_ms", "sweeps", "dropped"}
+    assert summary["sweeps"] == FRAMES and summary["dropped"] == 0
+    assert all(0 < summary[k]["p50"] <= summary[k]["p99"] for k in ("grid_ms", "predict_ms", "end_to_end_ms"))
+    assert summary["end_to_end_ms"]["p50"] >= summary["predict_ms"]["p50"]
+    text = cli(*base, "--out", str(tmp_path / "b.mcap"), "--policy", "queue")
+    assert text.exit_code == 0 and "end_to_end_ms" in text.stdout and "wrote" in text.stdout
+    quiet = cli(*base, "--out", str(tmp_path / "c.mcap"), "-q")
+    assert quiet.exit_code == 0 and quiet.stdout == "" and (tmp_path / "c.mcap").stat().st_size > 1000
+
+
+@pytest.mark.parametrize(
+    ("args", "code", "message"),
+    [
+        (["--rate", "-1"], 2, "--rate must be >= 0"),
+        (["--horizon", "0"], 2, "--horizon must be >= 1"),
+        (["--policy", "wait"], 2, "--policy must be one of drop, queue"),
+        (["--port", "70000", "--serve"], 2, "--port must be in"),
+        ([], 2, "nothing to publish to"),
+        (["--out", "x.txt"], 2, "must be an .mcap file"),
+    ],
+)
+def test_refused_options_are_one_line(drive, args, code, message):
+    done = cli(str(drive["log"]), "--checkpoint", str(drive["run"]), *args)
+    assert done.exit_code == code and message in done.output and "Traceback" not in done.output
+
+
+def test_unusable_inputs_are_one_line(drive, tmp_path):
+    missing = cli(str(tmp_path / "none"), "--checkpoint", str(drive["run"]), "-o", str(tmp_path / "x.mcap"))
+    assert missing.exit_code == 1 and "no such file" in missing.output
+    ego = tmp_path / "ego.pt"
+    torch.save(
+        {"model_name": "ego_persistence", "model_kwargs": {}, "model": {}, "gate_order": GATE_ORDER}, ego
+    )
+    refused = cli(str(drive["log"]), "--checkpoint", str(ego), "-o", str(tmp_path / "x.mcap"))
+    assert refused.exit_code == 2 and "ego_persistence cannot predict online" in refused.output
+    wrong = tmp_path / "wrong.pt"
+    state = torch.load(drive["run"] / "best.pt", weights_only=False)
+    torch.save({**state, "config": {**state["config"], "pool": 1}}, wrong)  # 128² grids for a 64² model
+    sized = cli(str(drive["log"]), "--checkpoint", str(wrong), "-o", str(tmp_path / "x.mcap"))
+    assert sized.exit_code == 2 and "cannot take these 128² grids" in sized.output
+
+
+def test_a_missing_torch_extra_is_one_line(drive, monkeypatch):
+    monkeypatch.setitem(sys.modules, "torch", None)
+    done = cli(str(drive["log"]), "--checkpoint", str(drive["run"]), "--serve")
+    assert done.exit_code == 1 and "needs the torch extra" in done.output
+
+
+def test_train_models_predict_online_refuses_window_options(drive, tmp_path):
+    args = [
+        "predict",
+        "--checkpoint",
+        str(drive["run"]),
+        "--input",
+        drive["shard"],
+        "--out",
+        str(tmp_path / "p.h5"),
+    ]
+    done = CliRunner().invoke(train_app, [*args, "--online", "--stride", "2"])
+    assert done.exit_code == 2 and "--online carries the state" in done.output
+    done = CliRunner().invoke(train_app, [*args, "--online", "--horizon", "2"])
+    assert done.exit_code == 0 and len(Shard(tmp_path / "p.h5")) == FRAMES * 2
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def watch(port: int, seen: dict) -> None:
+    """Connect with Foxglove's subprotocol, read the advertised channels, subscribe to /grid/p and wait
+    for one binary message (opcode 1: message data)."""
+    import websockets
+
+    for _ in range(200):
+        try:
+            ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"])
+            break
+        except OSError:
+            await asyncio.sleep(0.05)
+    async with ws:
+        seen["subprotocol"] = ws.subprotocol
+        channels: dict[str, dict] = {}
+        while "/grid/p" not in channels:
+            message = json.loads(await asyncio.wait_for(ws.recv(), 30))
+            if message.get("op") == "serverInfo":
+                seen["server"] = message["name"]
+            if message.get("op") == "advertise":
+                channels.update({c["topic"]: c for c in message["channels"]})
+        seen["channels"] = channels
+        grid = channels["/grid/p"]
+        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": grid["id"]}]}))
+        while True:
+            data = await asyncio.wait_for(ws.recv(), 30)
+            if isinstance(data, bytes) and data[0] == 1:
+                seen["message"] = data
+                return
+
+
+def test_the_live_server_speaks_foxglove_to_a_websocket_client(drive, tmp_path):
+    port = free_port()
+    seen: dict = {}
+    client = threading.Thread(target=lambda: asyncio.run(watch(port, seen)))
+    client.start()
+    done = cli(str(drive["log"]), "--checkpoint", str(drive["run"]), "--serve", "--host", "127.0.0.1",
+               "--port", str(port), "--rate", "0.5", "--horizon", "2", "-q")  # fmt: skip
+    client.join(60)
+    assert done.exit_code == 0, done.output
+    assert seen["subprotocol"] == "foxglove.sdk.v1" and seen["server"] == "gridgen stream"
+    assert {"/tf", "/grid/p", "/grid/m_o", "/grid/m_f"} <= set(seen["channels"])
+    assert seen["channels"]["/grid/p"]["schemaName"] == "foxglove.Grid"
+    message = seen["message"]
+    assert int.from_bytes(message[1:5], "little") == 7  # our subscription id, then the log time and the Grid
+    assert len(message) > 64 * 64 * 4
