@@ -32,6 +32,9 @@ from pipelines.data import GridSequences, collate_windows
 DEFAULT_BASELINES = ("persistence", "ego_persistence", "flow")
 """Scored beside every evaluated model on the same windows, unless ``baselines=()``."""
 
+PAIRED_AGAINST = "persistence"
+"""The baseline every other predictor's per-window differences are taken against."""
+
 
 @dataclass
 class Predictor:
@@ -163,6 +166,20 @@ def summarize_scores(
     return per_horizon, training
 
 
+def paired_differences(model: Scores, reference: Scores, train_horizon: int) -> dict[str, dict[str, float]]:
+    """IS and MSE of ``model`` minus ``reference`` window by window (mean, 95 % CI, n): the direct test of
+    "better on these windows", which the overlap of two separate intervals understates."""
+    m_mse, m_is, _ = model.arrays()
+    r_mse, r_is, _ = reference.arrays()
+    k = min(train_horizon, m_mse.shape[1])
+    out = {}
+    for key, a, b in (("is", m_is, r_is), ("mse", m_mse, r_mse)):
+        for when, delta in (("train", a[:, :k].mean(1) - b[:, :k].mean(1)), ("last", a[:, -1] - b[:, -1])):
+            mean, half, n = metrics.mean_ci95(delta)
+            out[f"{key}_{when}"] = {"mean": mean, "ci95": half, "n": n}
+    return out
+
+
 def default_report_dir(checkpoint: str | Path) -> Path:
     """``RUN/report`` for a run folder or a checkpoint inside one; ``compare RUN`` looks there."""
     path = Path(checkpoint)
@@ -260,6 +277,9 @@ def evaluate(
             *scores[p.name].arrays(), config.window - n_context, period
         )
         summaries[p.name] = {"n_params": p.n_params, "baseline": p.baseline, "training_horizon": training}
+        if p.name != PAIRED_AGAINST and PAIRED_AGAINST in scores:
+            paired = paired_differences(scores[p.name], scores[PAIRED_AGAINST], config.window - n_context)
+            summaries[p.name]["paired"] = {"against": PAIRED_AGAINST, **paired}
     meta = {
         "model": main.name,
         "model_kwargs": config.model_kwargs if checkpoint is not None else {},
@@ -358,6 +378,7 @@ def report_rows(folder: Path, metrics_: dict[str, Any], meta: dict[str, Any]) ->
                 "last_s": _last_seconds(per_horizon),
                 **{f"{k}_train": (_nan(th[k]["mean"]), _nan(th[k]["ci95"])) for k in ("is", "mse", "mobbm")},
                 **{f"{k}_last": last[k] for k in ("is", "mse", "mobbm")},
+                "paired": summary.get("paired"),
             }
         )
     return rows
@@ -414,6 +435,9 @@ def compare(paths: Sequence[str | Path], out: str | Path | None = None) -> str:
     rows.sort(key=lambda r: r["baseline"])
     markdown, table_csv = report.results_table(rows)
     markdown += "\n" + "\n".join(standings(rows)) + "\n"
+    paired = paired_lines(rows)
+    if paired:
+        markdown += "\n" + "\n".join(paired) + "\n"
     if out is not None:
         out = Path(out)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -455,6 +479,27 @@ def standings(rows: Sequence[dict[str, Any]], against: str = "persistence") -> l
             verdict = compare_intervals(row[key], ref[key], closer_to=1.0 if name == "MOBBM" else None)
             parts.append(f"{name} {when} {verdict}")
         lines.append(f"{row['label']} vs {against}: " + ", ".join(parts))
+    return lines
+
+
+def paired_lines(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """One line per learned model with its per-window differences to the paired baseline (negative: lower
+    IS or MSE than the baseline on the same windows)."""
+    from pipelines.report import format_cell
+
+    lines = []
+    for row in rows:
+        paired = row.get("paired")
+        if row["baseline"] or not paired:
+            continue
+        parts = []
+        for key, name in (("is", "IS"), ("mse", "MSE")):
+            for when, seconds in (("train", row["train_s"]), ("last", row["last_s"])):
+                d = paired[f"{key}_{when}"]
+                cell = format_cell(name, (_nan(d["mean"]), _nan(d["ci95"])), signed=True)
+                parts.append(f"{name} {seconds:g} s {cell}")
+        head = f"{row['label']} − {paired['against']}, paired over the same windows"
+        lines.append(f"{head}: " + ", ".join(parts))
     return lines
 
 

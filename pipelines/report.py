@@ -356,11 +356,14 @@ RESULT_COLUMNS = (
 )
 
 
-def _cell(name: str, value: tuple[float, float]) -> str:
+def format_cell(name: str, value: tuple[float, float], signed: bool = False) -> str:
+    """One table cell "mean ± ci95" of metric ``name`` (MSE in scientific notation), "+" shown on a
+    positive mean when ``signed``."""
     mean, ci = value
+    sign = "+" if signed and mean > 0 else ""
     if name == "MSE":
-        return f"{format_sci(mean)} ± {format_sci(ci, 1)}"
-    return f"{format_is(mean)} ± {format_is(ci)}"
+        return f"{sign}{format_sci(mean)} ± {format_sci(ci, 1)}"
+    return f"{sign}{format_is(mean)} ± {format_is(ci)}"
 
 
 def results_table(rows: Sequence[Mapping[str, Any]]) -> tuple[str, str]:
@@ -396,7 +399,7 @@ def results_table(rows: Sequence[Mapping[str, Any]]) -> tuple[str, str]:
         label = str(row.get("label", row["model"]))
         cells = []
         for key, name, _ in RESULT_COLUMNS:
-            cell = _cell(name, row[key])
+            cell = format_cell(name, row[key])
             cells.append(f"**{cell}**" if best[key] == k else cell)
         minutes = row.get("train_min")
         shown = f"*{label}*" if row.get("baseline") else label

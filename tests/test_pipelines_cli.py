@@ -210,6 +210,14 @@ def test_a_perfect_prediction_scores_perfectly(shards, tmp_path):
     assert per["mse"]["mean"] == [0.0] * 25 and per["is"]["mean"] == [0.0] * 25
     assert per["mobbm"]["mean"] == [1.0] * 25 and per["mobbm"]["n"] == [4] * 25
     assert (th["mse"]["mean"], th["is"]["mean"], th["mobbm"]["mean"], th["frames"]) == (0.0, 0.0, 1.0, 15)
+    models_ = document["meta"]["models"]
+    paired, held = models_["_oracle_test_model"]["paired"], models_["persistence"]["training_horizon"]
+    assert paired["against"] == "persistence" and "paired" not in models_["persistence"]
+    for key in ("is", "mse"):  # a perfect model's difference is minus persistence's own error
+        assert paired[f"{key}_train"]["mean"] == pytest.approx(-held[key]["mean"])
+        assert paired[f"{key}_train"]["ci95"] == pytest.approx(held[key]["ci95"])
+        last = document["metrics"]["persistence"][key]["mean"][-1]
+        assert paired[f"{key}_last"]["mean"] == pytest.approx(-last)
 
 
 def test_compare_writes_the_table(report, tmp_path):
@@ -222,6 +230,9 @@ def test_compare_writes_the_table(report, tmp_path):
     assert cells[1] == "0.0" and float(cells[2]) >= 0 and cells[3].startswith(f"{expected_is} ± ")
     assert result.output.count("| *persistence* |") == 1, "a baseline of the same windows is shown once"
     assert f"{TINY} (tiny) vs persistence: IS 1.2 s " in result.output
+    paired = meta["models"][TINY]["paired"]["is_train"]
+    cell = f"{'+' if paired['mean'] > 0 else ''}{paired['mean']:.2f} ± {paired['ci95']:.2f}"
+    assert f"{TINY} (tiny) − persistence, paired over the same windows: IS 1.2 s {cell}, " in result.output
     assert (tmp_path / "table.md").read_text() == result.output
     assert (tmp_path / "table_horizon.png").stat().st_size > 0
     with open(tmp_path / "table.csv") as fh:
