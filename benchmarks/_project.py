@@ -9,7 +9,7 @@ from pathlib import Path
 BIN = Path(sys.executable).parent
 
 
-def compare(reports: list[str], out: Path) -> str:
-    """``train-models compare REPORTS --out OUT``; its table and standings."""
-    command = [str(BIN / "train-models"), "compare", *reports, "--out", str(out)]
+def compare(reports: list[str], out: Path, against: str = "persistence") -> str:
+    """``train-models compare REPORTS --out OUT --against AGAINST``; its table, standings and paired lines."""
+    command = [str(BIN / "train-models"), "compare", *reports, "--out", str(out), "--against", against]
     return subprocess.run(command, capture_output=True, text=True, check=True).stdout

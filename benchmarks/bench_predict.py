@@ -7,8 +7,9 @@ drives of ``--frames 310`` sweeps, so the test drives hold 30 non-overlapping wi
 ``gridgen convert``, then for each model ``train-models fit --preset cpu`` and ``train-models evaluate``
 (which scores persistence, ego_persistence and flow on the same windows), and ``train-models compare``.
 It prints the results table (IS, MSE, MOBBM ± 95 % CI over 0.1–1.5 s and at 2.5 s, training minutes),
-the standings of each model against persistence, and the wall time of every step; the table, its CSV and
-the horizon plot are written to WORK/report.*. Steps whose outputs exist are reused (``--fresh`` redoes
+the standings of each model against persistence and its paired differences on the same windows, the same
+against plain ``prednet`` (the paper's claim), and the wall time of every step; the table, its CSV and
+the horizon plot are written to WORK/report.* (WORK/report_vs_prednet.* ranked against prednet). Steps whose outputs exist are reused (``--fresh`` redoes
 everything), so an interrupted benchmark continues where it stopped.
 """
 
@@ -148,6 +149,10 @@ def main() -> None:
     table = compare(reports, work / "report")
     print()
     print(table)
+    if "prednet" in names and len(names) > 1:  # the paper's claim: attention against plain PredNet
+        against = compare(reports, work / "report_vs_prednet", against="prednet")
+        print("against plain PredNet on the same windows:")
+        print(against[against.index("\n\n") + 2 :])
     print("wall time per step:")
     for step, seconds in times.items():
         print(f"  {step:<24} {seconds / 60:6.1f} min")

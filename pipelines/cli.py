@@ -158,13 +158,16 @@ def evaluate(
 def compare(
     runs: list[Path] = typer.Argument(..., help="Run folders or report folders (containing metrics.json)."),
     out: Path = typer.Option(None, "--out", help="Write OUT.md, OUT.csv and OUT_horizon.png."),
+    against: str = typer.Option(
+        "persistence", "--against", help="The model or baseline each learned model is ranked and paired with."
+    ),
 ) -> None:
-    """Print the results table (models and baselines, IS/MSE/MOBBM ± 95 % CI) and the standings against
-    persistence for several evaluated runs."""
+    """Print the results table (models and baselines, IS/MSE/MOBBM ± 95 % CI), each learned model's
+    standing against persistence (or --against) and its paired differences on the same windows."""
     from pipelines.evaluate import compare as run_compare
 
     with _one_line_errors():
-        typer.echo(run_compare(runs, out), nl=False)
+        typer.echo(run_compare(runs, out, against), nl=False)
 
 
 @app.command(rich_help_panel="Evaluation")

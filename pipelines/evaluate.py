@@ -32,9 +32,6 @@ from pipelines.data import GridSequences, collate_windows
 DEFAULT_BASELINES = ("persistence", "ego_persistence", "flow")
 """Scored beside every evaluated model on the same windows, unless ``baselines=()``."""
 
-PAIRED_AGAINST = "persistence"
-"""The baseline every other predictor's per-window differences are taken against."""
-
 
 @dataclass
 class Predictor:
@@ -166,17 +163,28 @@ def summarize_scores(
     return per_horizon, training
 
 
-def paired_differences(model: Scores, reference: Scores, train_horizon: int) -> dict[str, dict[str, float]]:
-    """IS and MSE of ``model`` minus ``reference`` window by window (mean, 95 % CI, n): the direct test of
-    "better on these windows", which the overlap of two separate intervals understates."""
-    m_mse, m_is, _ = model.arrays()
-    r_mse, r_is, _ = reference.arrays()
-    k = min(train_horizon, m_mse.shape[1])
+def per_window(scores: Scores, train_horizon: int) -> dict[str, list[float]]:
+    """IS and MSE of every window, over the training horizon and at the last horizon, in window order:
+    what ``compare`` pairs two predictors scored on the same windows with."""
+    mse, similarity, _ = scores.arrays()
+    k = min(train_horizon, mse.shape[1])
     out = {}
-    for key, a, b in (("is", m_is, r_is), ("mse", m_mse, r_mse)):
-        for when, delta in (("train", a[:, :k].mean(1) - b[:, :k].mean(1)), ("last", a[:, -1] - b[:, -1])):
-            mean, half, n = metrics.mean_ci95(delta)
-            out[f"{key}_{when}"] = {"mean": mean, "ci95": half, "n": n}
+    for key, values in (("is", similarity), ("mse", mse)):
+        out[f"{key}_train"] = values[:, :k].mean(axis=1).tolist()
+        out[f"{key}_last"] = values[:, -1].tolist()
+    return out
+
+
+def paired_differences(
+    model: dict[str, list[float]], reference: dict[str, list[float]]
+) -> dict[str, tuple[float, float]]:
+    """(mean, 95 % CI half-width) of ``model`` minus ``reference`` window by window for each per-window
+    value both hold: the direct test of "better on these windows", which the overlap of two separate
+    intervals understates."""
+    out = {}
+    for key in model.keys() & reference.keys():
+        mean, half, _ = metrics.mean_ci95(np.asarray(model[key]) - np.asarray(reference[key]))
+        out[key] = (mean, half)
     return out
 
 
@@ -277,9 +285,7 @@ def evaluate(
             *scores[p.name].arrays(), config.window - n_context, period
         )
         summaries[p.name] = {"n_params": p.n_params, "baseline": p.baseline, "training_horizon": training}
-        if p.name != PAIRED_AGAINST and PAIRED_AGAINST in scores:
-            paired = paired_differences(scores[p.name], scores[PAIRED_AGAINST], config.window - n_context)
-            summaries[p.name]["paired"] = {"against": PAIRED_AGAINST, **paired}
+        summaries[p.name]["per_window"] = per_window(scores[p.name], config.window - n_context)
     meta = {
         "model": main.name,
         "model_kwargs": config.model_kwargs if checkpoint is not None else {},
@@ -378,7 +384,7 @@ def report_rows(folder: Path, metrics_: dict[str, Any], meta: dict[str, Any]) ->
                 "last_s": _last_seconds(per_horizon),
                 **{f"{k}_train": (_nan(th[k]["mean"]), _nan(th[k]["ci95"])) for k in ("is", "mse", "mobbm")},
                 **{f"{k}_last": last[k] for k in ("is", "mse", "mobbm")},
-                "paired": summary.get("paired"),
+                "per_window": summary.get("per_window"),
             }
         )
     return rows
@@ -397,9 +403,9 @@ def _last_seconds(per_horizon: dict[str, Any]) -> float:
     return float("nan")
 
 
-def compare(paths: Sequence[str | Path], out: str | Path | None = None) -> str:
-    """The results table of several reports (models and their baselines) and the standings against
-    ``persistence``, as Markdown.
+def compare(paths: Sequence[str | Path], out: str | Path | None = None, against: str = "persistence") -> str:
+    """The results table of several reports (models and their baselines), the standings of each learned
+    model against ``against`` and their paired differences on the same windows, as Markdown.
 
     Every learned model's row; a baseline once per distinct set of windows (labelled with the report
     folder when two reports scored different windows). With ``out`` the table also goes to OUT.md and
@@ -434,8 +440,8 @@ def compare(paths: Sequence[str | Path], out: str | Path | None = None) -> str:
                 dashed.add(label)
     rows.sort(key=lambda r: r["baseline"])
     markdown, table_csv = report.results_table(rows)
-    markdown += "\n" + "\n".join(standings(rows)) + "\n"
-    paired = paired_lines(rows)
+    markdown += "\n" + "\n".join(standings(rows, against)) + "\n"
+    paired = paired_lines(rows, against)
     if paired:
         markdown += "\n" + "\n".join(paired) + "\n"
     if out is not None:
@@ -457,10 +463,10 @@ def standings(rows: Sequence[dict[str, Any]], against: str = "persistence") -> l
     """
     reference = {r["windows"]: r for r in rows if r["model"] == against}
     if not reference:
-        return [f"(no {against} baseline in these reports: evaluate with its default baselines to rank)"]
+        return [f"(no {against} in these reports: evaluate with the default baselines, or name a model)"]
     lines = []
     for row in rows:
-        if row["baseline"]:
+        if row["baseline"] or row["model"] == against:
             continue
         ref = reference.get(row["windows"])
         if ref is None:
@@ -482,24 +488,25 @@ def standings(rows: Sequence[dict[str, Any]], against: str = "persistence") -> l
     return lines
 
 
-def paired_lines(rows: Sequence[dict[str, Any]]) -> list[str]:
-    """One line per learned model with its per-window differences to the paired baseline (negative: lower
-    IS or MSE than the baseline on the same windows)."""
+def paired_lines(rows: Sequence[dict[str, Any]], against: str = "persistence") -> list[str]:
+    """One line per learned model (other than ``against``) with its IS and MSE differences to ``against``
+    on the same windows (negative: lower than ``against``), for reports that stored per-window values."""
     from pipelines.report import format_cell
 
+    reference = {r["windows"]: r for r in rows if r["model"] == against and r.get("per_window")}
     lines = []
     for row in rows:
-        paired = row.get("paired")
-        if row["baseline"] or not paired:
+        ref = reference.get(row["windows"])
+        if row["baseline"] or row["model"] == against or ref is None or not row.get("per_window"):
             continue
+        paired = paired_differences(row["per_window"], ref["per_window"])
         parts = []
         for key, name in (("is", "IS"), ("mse", "MSE")):
             for when, seconds in (("train", row["train_s"]), ("last", row["last_s"])):
-                d = paired[f"{key}_{when}"]
-                cell = format_cell(name, (_nan(d["mean"]), _nan(d["ci95"])), signed=True)
-                parts.append(f"{name} {seconds:g} s {cell}")
-        head = f"{row['label']} − {paired['against']}, paired over the same windows"
-        lines.append(f"{head}: " + ", ".join(parts))
+                if f"{key}_{when}" in paired:
+                    cell = format_cell(name, paired[f"{key}_{when}"], signed=True)
+                    parts.append(f"{name} {seconds:g} s {cell}")
+        lines.append(f"{row['label']} − {ref['label']}, paired over the same windows: " + ", ".join(parts))
     return lines
 
 

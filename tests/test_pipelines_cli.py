@@ -15,7 +15,9 @@ from typer.testing import CliRunner
 from gridgen.shards import Shard, dequantize_masses, quantize_masses
 from pipelines.checkpoint import load_trained
 from pipelines.cli import app
+from pipelines.evaluate import paired_differences
 from pipelines.predict import rollout, window_starts
+from pipelines.report import format_sci
 
 runner = CliRunner()
 
@@ -211,13 +213,15 @@ def test_a_perfect_prediction_scores_perfectly(shards, tmp_path):
     assert per["mobbm"]["mean"] == [1.0] * 25 and per["mobbm"]["n"] == [4] * 25
     assert (th["mse"]["mean"], th["is"]["mean"], th["mobbm"]["mean"], th["frames"]) == (0.0, 0.0, 1.0, 15)
     models_ = document["meta"]["models"]
-    paired, held = models_["_oracle_test_model"]["paired"], models_["persistence"]["training_horizon"]
-    assert paired["against"] == "persistence" and "paired" not in models_["persistence"]
-    for key in ("is", "mse"):  # a perfect model's difference is minus persistence's own error
-        assert paired[f"{key}_train"]["mean"] == pytest.approx(-held[key]["mean"])
-        assert paired[f"{key}_train"]["ci95"] == pytest.approx(held[key]["ci95"])
+    perfect, held = models_["_oracle_test_model"]["per_window"], models_["persistence"]["per_window"]
+    assert perfect == {k: [0.0] * len(v) for k, v in held.items()} and len(held["is_train"]) == 4
+    th_held = models_["persistence"]["training_horizon"]
+    for key in ("is", "mse"):  # per-window values average to the reported ones
+        assert np.mean(held[f"{key}_train"]) == pytest.approx(th_held[key]["mean"])
         last = document["metrics"]["persistence"][key]["mean"][-1]
-        assert paired[f"{key}_last"]["mean"] == pytest.approx(-last)
+        assert np.mean(held[f"{key}_last"]) == pytest.approx(last)
+    paired = paired_differences(perfect, held)  # a perfect model's difference is minus persistence's error
+    assert paired["is_train"] == pytest.approx((-th_held["is"]["mean"], th_held["is"]["ci95"]))
 
 
 def test_compare_writes_the_table(report, tmp_path):
@@ -230,9 +234,19 @@ def test_compare_writes_the_table(report, tmp_path):
     assert cells[1] == "0.0" and float(cells[2]) >= 0 and cells[3].startswith(f"{expected_is} ± ")
     assert result.output.count("| *persistence* |") == 1, "a baseline of the same windows is shown once"
     assert f"{TINY} (tiny) vs persistence: IS 1.2 s " in result.output
-    paired = meta["models"][TINY]["paired"]["is_train"]
-    cell = f"{'+' if paired['mean'] > 0 else ''}{paired['mean']:.2f} ± {paired['ci95']:.2f}"
+    tiny, held = meta["models"][TINY]["per_window"], meta["models"]["persistence"]["per_window"]
+    mean, ci = paired_differences(tiny, held)["is_train"]
+    cell = f"{'+' if mean > 0 else ''}{mean:.2f} ± {ci:.2f}"
     assert f"{TINY} (tiny) − persistence, paired over the same windows: IS 1.2 s {cell}, " in result.output
+    flow = invoke("compare", report, "--against", "flow")
+    assert flow.exit_code == 0, flow.output
+    mean, ci = paired_differences(tiny, meta["models"]["flow"]["per_window"])["mse_last"]
+    assert f"{TINY} vs flow: IS 1.2 s " in flow.output and " vs persistence" not in flow.output
+    assert f"{TINY} − flow, paired over the same windows: " in flow.output
+    last_mse = f"MSE 1.2 s {'+' if mean > 0 else ''}{format_sci(mean)} ± {format_sci(ci, 1)}\n"
+    assert flow.output.endswith(last_mse), flow.output
+    nobody = invoke("compare", report, "--against", "nobody")
+    assert nobody.exit_code == 0 and "(no nobody in these reports" in nobody.output
     assert (tmp_path / "table.md").read_text() == result.output
     assert (tmp_path / "table_horizon.png").stat().st_size > 0
     with open(tmp_path / "table.csv") as fh:
