@@ -87,7 +87,12 @@ from pipelines.data import GridSequences, collate_windows
 
 
 class TrainingDiverged(GridgenError, RuntimeError):
-    """The loss became NaN or infinite; the message names the step and the last good checkpoint."""
+    """The loss or the weights diverged; the message names the stage, epoch and the last good checkpoint."""
+
+
+EXPLODED = 1e6
+"""A weight beyond ±EXPLODED means the updates diverged (a float32 network never needs one): the epoch's
+weights are not saved. A huge learning rate saturates the outputs long before the loss turns NaN."""
 
 
 # ----------------------------------------------------------------------------------------------- runtime
@@ -316,6 +321,14 @@ class Trainer:
                 f"{last}: holds model {self.state.get('model_name')!r}, the run's configuration says "
                 f"{config.model!r}"
             )
+        if self.state is not None and self._complete(self.state):
+            raise TrainConfigError(
+                f"--resume: the run in {self.run} is complete (stage {self.state['stage']}, epoch "
+                f"{self.state['epoch'] + 1} of {config.epochs}, model.safetensors written): nothing to "
+                "train; evaluate it, or train it again with --overwrite"
+            )
+        # (stage, epoch) of the last checkpoint written, named when training diverges
+        self.saved = (self.state["stage"], self.state["epoch"]) if self.state else None
         self.train_seconds = float(self.state.get("train_seconds", 0.0)) if self.state else 0.0
         seed_everything(config.seed + self.rt.rank)
         self.train_set, self.val_set = self._datasets()
@@ -335,6 +348,13 @@ class Trainer:
         self.log = (
             RunLog(self.run, config, self.state["step"] if self.state else None) if self.rt.main else None
         )
+
+    def _complete(self, state: dict[str, Any]) -> bool:
+        """Whether ``state`` ends the last stage and the run's final files are written."""
+        finished = (
+            state.get("stage") == self.config.stages[-1] and state.get("epoch", -1) + 1 >= self.config.epochs
+        )
+        return finished and (self.run / "best.pt").exists() and (self.run / "model.safetensors").exists()
 
     def _datasets(self) -> tuple[GridSequences, GridSequences]:
         c = self.config
@@ -422,6 +442,7 @@ class Trainer:
             step = self._epoch(stage, epoch, step, optimizer, mine)
             val_loss = self.validate(stage)
             self.train_seconds += time.perf_counter() - started  # training and validation, no start-up
+            self._check_weights(stage, epoch, step)
             if len(self.val_set) and not math.isfinite(val_loss):
                 raise TrainingDiverged(
                     f"validation loss is {val_loss} after epoch {epoch + 1} of stage {stage} (step {step}); "
@@ -458,7 +479,15 @@ class Trainer:
             self._check_finite(loss, step, stage, epoch, i)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            optimizer.step()
+            try:
+                optimizer.step()
+            except RuntimeError as exc:  # a learning rate past float32's range
+                if "overflow" not in str(exc):
+                    raise
+                raise TrainingDiverged(
+                    f"the update at step {step + 1} (stage {stage}, epoch {epoch + 1}, iteration {i + 1}) "
+                    f"overflows float32 at learning rate {lr:g}; stopping, {self._last_good()}"
+                ) from None
             step += 1
             now = time.perf_counter()
             rate = c.batch_size * rt.world / max(now - tick, 1e-9)
@@ -482,9 +511,24 @@ class Trainer:
                 f"iteration {i + 1}); stopping, {self._last_good()}"
             )
 
+    def _check_weights(self, stage: str, epoch: int, step: int) -> None:
+        """Stop before a checkpoint would save weights that are not finite or have exploded."""
+        largest = torch.stack([p.detach().abs().max().float() for p in self.model.parameters() if p.numel()])
+        worst = float(largest.max()) if torch.isfinite(largest).all() else math.nan
+        if math.isfinite(worst) and worst <= EXPLODED:
+            return
+        what = "not finite" if math.isnan(worst) else f"exploded (largest |w| {worst:.3g} > {EXPLODED:g})"
+        raise TrainingDiverged(
+            f"weights are {what} after epoch {epoch + 1} of stage {stage} (step {step}); stopping without "
+            f"saving them, {self._last_good()}"
+        )
+
     def _last_good(self) -> str:
-        last = self.ckpt_dir / "last.pt"
-        return f"the last good checkpoint is {last}" if last.exists() else "no checkpoint was written yet"
+        """Where the run can be resumed from: the last checkpoint written, with its stage and epoch."""
+        if self.saved is None:
+            return "no checkpoint was written yet"
+        stage, epoch = self.saved
+        return f"the last good checkpoint is {self.ckpt_dir / 'last.pt'} (stage {stage}, epoch {epoch + 1})"
 
     @torch.no_grad()
     def validate(self, stage: str) -> float:
@@ -542,6 +586,7 @@ class Trainer:
             if improved:
                 save_atomic(state, self.ckpt_dir / f"best_{stage}.pt")
             save_atomic(state, self.ckpt_dir / "last.pt")
+        self.saved = (stage, epoch)
         if self.rt.distributed:
             torch.distributed.barrier()
 

@@ -427,12 +427,40 @@ def cut_rosbag2_mcap(root: Path, logs: Path) -> Case:
     return Case(convert_args(folder, out), 0, ["rec frame", "reading stops there"], shards=1, output=out)
 
 
-def cut_rosbag2_sqlite(root: Path, logs: Path) -> Case:
-    from gridgen.synth.rosbag_writer import write_rosbag2
+def cut_rosbag2_sqlite(fraction: float) -> Callable:
+    """A rosbag2 whose .db3 keeps ``fraction`` of its bytes: its intact sweeps convert, the cut is named."""
 
-    folder = write_rosbag2(drive_frames(), root / "rec", storage="sqlite3")
-    cut_in_half(next(folder.glob("*.db3")))
-    return Case(convert_args(folder, root / "out"), 1, ["failed", "rec", "malformed"])
+    def build(root: Path, logs: Path) -> Case:
+        from gridgen.synth.rosbag_writer import write_rosbag2
+
+        folder = write_rosbag2(drive_frames(12), root / "rec", storage="sqlite3")
+        db = next(folder.glob("*.db3"))
+        db.write_bytes(db.read_bytes()[: int(db.stat().st_size * fraction)])
+        out = root / "out"
+        needles = ["rec frame", "rec.db3 is cut short", "messages recovered", "reading stops there"]
+        return Case(convert_args(folder, out), 0, needles, shards=1, output=out)
+
+    return build
+
+
+def cut_ros1_in_last_chunk(compression: str | None) -> Callable:
+    """A ROS 1 bag cut inside a chunk: the complete messages of that chunk convert too."""
+
+    def build(root: Path, logs: Path) -> Case:
+        from rosbags.rosbag1 import Reader
+
+        from gridgen.synth.rosbag_writer import write_rosbag1
+
+        bag = write_rosbag1(drive_frames(30), root / "drive.bag", compression=compression)
+        with Reader(bag) as reader:
+            starts = sorted(c.pos for c in reader.chunk_infos)
+        data = bag.read_bytes()
+        bag.write_bytes(data[: (starts[1] + starts[2]) // 2])
+        out = root / "out"
+        needles = ["drive.bag frame", "last chunk at byte", "cut short after", "reading stops there"]
+        return Case(convert_args(bag, out), 0, needles, shards=1, output=out)
+
+    return build
 
 
 def cut_mcap(root: Path, logs: Path) -> Case:
@@ -670,7 +698,12 @@ CASES: dict[str, Callable[[Path, Path], Case]] = {
     # ROS logs
     "ros1-bag-cut-in-half": cut_ros1,
     "rosbag2-mcap-cut-in-half": cut_rosbag2_mcap,
-    "rosbag2-sqlite-cut-in-half": cut_rosbag2_sqlite,
+    "rosbag2-sqlite-cut-in-half": cut_rosbag2_sqlite(0.5),
+    "rosbag2-sqlite-cut-at-30-percent": cut_rosbag2_sqlite(0.3),
+    "rosbag2-sqlite-cut-at-80-percent": cut_rosbag2_sqlite(0.8),
+    "ros1-bag-cut-inside-a-chunk": cut_ros1_in_last_chunk(None),
+    "ros1-bag-cut-inside-an-lz4-chunk": cut_ros1_in_last_chunk("lz4"),
+    "ros1-bag-cut-inside-a-bz2-chunk": cut_ros1_in_last_chunk("bz2"),
     "mcap-cut-in-half": cut_mcap,
     "garbage-bag-in-folder": junk_in_folder("junk.bag", b"not a bag" * 20, ["not a ROS 1 bag"]),
     "empty-bag-in-folder": junk_in_folder("empty.bag", b"", ["empty file"]),

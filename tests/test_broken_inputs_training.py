@@ -69,6 +69,10 @@ def world(tmp_path_factory):
     (bad / "report" / "metrics.json").write_text("{not json")
     (bad / "a_file").write_text("x")
     (bad / "bad.toml").write_text("epochs = = 1\n")
+    diverged = root / "diverged"  # t+1 trains, t+5's updates explode: stopped before saving them
+    fit = [*_fill(FIT, {"root": root}, ""), "--data", str(shards), "--out", str(diverged), "t5_lr=1e8"]
+    result = runner.invoke(app, fit)
+    assert result.exit_code == 1 and "weights are exploded" in result.output, result.output
     last = run / "checkpoints" / "last.pt"
     for name, data in (("truncated_last", last.read_bytes()[:100]), ("garbage_last", b"junk")):
         copy = root / name
@@ -162,6 +166,43 @@ CASES = {
     ),
     "fit resume nothing": (["fit", "--out", "{root}/nothing", "--resume"], 2, "config.toml"),
     "fit resume changed": (["fit", "--out", "{run}", "--resume", "seed=5"], 2, "seed differ"),
+    "fit loss diverges": (
+        FIT + ["--data", "{shards}", "--out", "{out}", "t5_lr=1e8"],
+        1,
+        "weights are exploded (largest |w| 1.67e+08 > 1e+06) after epoch 1 of stage t+5 (step 4); stopping "
+        "without saving them, the last good checkpoint is",
+    ),
+    "fit loss becomes nan": (
+        FIT + ["--data", "{shards}", "--out", "{out}", "model_kwargs.nan_after=3"],
+        1,
+        "loss is nan at step 4 (stage t+5, epoch 1, iteration 2); stopping, the last good checkpoint is",
+    ),
+    "fit update overflows": (
+        FIT + ["--data", "{shards}", "--out", "{out}", "t5_lr=1e39"],
+        1,
+        "overflows float32 at learning rate",
+    ),
+    "fit resume after a divergence": (
+        ["fit", "--out", "{root}/diverged", "--resume"],
+        1,
+        "after epoch 1 of stage t+5 (step 4); stopping without saving them, the last good checkpoint is "
+        "{root}/diverged/checkpoints/last.pt (stage t+1, epoch 1)",
+    ),
+    "fit resume after a divergence as another model": (
+        ["fit", "--out", "{root}/diverged", "--resume", "--model", "convlstm"],
+        2,
+        "--resume: model differ",
+    ),
+    "fit resume after a divergence with a new rate": (
+        ["fit", "--out", "{root}/diverged", "--resume", "t5_lr=1e-4"],
+        2,
+        "--resume: t5_lr differ",
+    ),
+    "fit resume a complete run": (
+        ["fit", "--out", "{run}", "--resume"],
+        2,
+        "is complete (stage t+5, epoch 1",
+    ),
     "fit nan in validation": (
         FIT + ["--data", "{shards}", "--out", "{out}", "model_kwargs.nan_in_eval=true"],
         1,
@@ -267,13 +308,15 @@ CASES = {
 @pytest.mark.parametrize("case", list(CASES))
 def test_broken_input(world, case):
     args, code, message = CASES[case]
+    message = message.replace("{root}", str(world["root"]))
     before = set(Path.cwd().glob("*.partial"))
     result = runner.invoke(app, _fill(args, world, case))
     output = result.output.strip()
     assert result.exit_code == code, output
     assert "Traceback" not in output and len(output.splitlines()) == 1, output
     assert output.startswith("error: ") and message in output, output
-    if args[0] == "fit" and "{out}" in args and "nan" not in case:  # a failed start leaves no run behind
+    started = ("nan", "diverges", "overflows")  # runs that start, then stop
+    if args[0] == "fit" and "{out}" in args and not any(w in case for w in started):  # no run behind
         assert not (world["root"] / "out" / case.replace(" ", "_") / "config.toml").exists()
     partials = [p for p in world["root"].rglob("*") if p.name.endswith(".partial") or ".tmp" in p.name]
     assert not partials and set(Path.cwd().glob("*.partial")) == before
@@ -309,3 +352,51 @@ def test_a_truncated_metrics_file_names_itself(world, tmp_path):
     (report / "metrics.json").write_text(json.dumps({"meta": {}}))
     result = runner.invoke(app, ["compare", str(report)])
     assert result.exit_code == 1 and "metrics.json: not a metrics.json" in result.output
+
+
+def _files(run: Path) -> dict[str, bytes]:
+    """Every file of a run folder by name (log.csv without its timing column, which a rerun changes)."""
+    files = {str(p.relative_to(run)): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
+    if "log.csv" in files:
+        rows = files["log.csv"].decode().splitlines()
+        files["log.csv"] = "\n".join(row.rsplit(",", 1)[0] for row in rows).encode()
+    return files
+
+
+def test_a_divergence_keeps_the_good_weights_and_resume_never_reports_another_model(world):
+    """t+1 trains, t+5 explodes: nothing of t+5 is saved; --resume continues from t+1's checkpoint with the
+    same model and configuration (and stops at the same place), another model or rate is refused, and no
+    command writes a file or reports a trained model."""
+    from pipelines.train import EXPLODED
+
+    run = world["root"] / "diverged"
+    files = _files(run)
+    assert sorted(files) == [
+        "checkpoints/best_t+1.pt", "checkpoints/last.pt", "config.toml", "log.csv", "val.csv"
+    ]  # fmt: skip
+    last = torch.load(run / "checkpoints" / "last.pt", weights_only=False)
+    assert last["stage"] == "t+1" and last["model_name"] == TINY
+    assert all(torch.isfinite(w).all() and w.abs().max() <= EXPLODED for w in last["model"].values())
+    for extra in ([], ["--model", "convlstm"], ["t5_lr=1e-4"], ["--model", TINY, "epochs=2"]):
+        result = runner.invoke(app, ["fit", "--out", str(run), "--resume", *extra])
+        assert result.exit_code in (1, 2) and len(result.output.strip().splitlines()) == 1, result.output
+        assert "trained" not in result.output, result.output
+        assert _files(run) == files  # the good weights, the logs and the configuration untouched
+
+
+def test_resume_after_a_nan_loss_continues_from_the_last_good_checkpoint(world, tmp_path):
+    out = tmp_path / "run"
+    args = [*_fill(FIT, world, ""), "--data", str(world["shards"]), "--out", str(out)]
+    first = runner.invoke(app, [*args, "model_kwargs.nan_after=3"])
+    assert first.exit_code == 1 and "stage t+1, epoch 1)" in first.output, first.output
+    before = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
+    assert before["stage"] == "t+1" and not (out / "model.safetensors").exists()
+    resumed = runner.invoke(app, ["fit", "--out", str(out), "--resume"])  # a fresh model: 3 calls before NaN
+    assert resumed.exit_code == 0 and resumed.output.startswith(f"trained {TINY}:"), resumed.output
+    after = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
+    assert after["stage"] == "t+5" and after["model_name"] == TINY
+    assert after["config"] == before["config"]  # the same configuration, nan_after included
+    best = torch.load(out / "best.pt", weights_only=False)
+    assert all(torch.isfinite(w).all() for w in best["model"].values())
+    again = runner.invoke(app, ["fit", "--out", str(out), "--resume"])
+    assert again.exit_code == 2 and "is complete" in again.output and "trained" not in again.output

@@ -81,8 +81,8 @@ def test_fit_preset_quick(shards, tmp_path):
 
 def test_fit_resume_of_a_finished_run_keeps_its_weights(run):
     before = load_file(run / "model.safetensors")
-    result = invoke("fit", "--out", run, "--resume")
-    assert result.exit_code == 0, result.output
+    result = invoke("fit", "--out", run, "--resume")  # refused: it would report a model it did not train
+    assert result.exit_code == 2 and "is complete" in result.output and "trained" not in result.output
     after = load_file(run / "model.safetensors")
     assert all(torch.equal(before[k], after[k]) for k in before)
     result = invoke("fit", "--out", run, "--resume", "--preset", "quick")

@@ -36,6 +36,27 @@ def _in_rosbag2_folder(path: Path) -> bool:
         return b"rosbag2_bagfile_information" in f.read(4096)
 
 
+def register_definition(store: Any, name: str, encoding: str, text: str) -> None:
+    """Register ``name``'s types in a rosbags typestore from its ``ros2msg`` definition.
+
+    Without one (or with an IDL definition) the standard ROS 2 Humble types are used, if ``name`` is
+    standard (ValueError if not). Types another definition already registered differently are kept.
+    """
+    from rosbags.typesys import Stores, TypesysError, get_types_from_msg, get_typestore
+
+    if encoding == "ros2msg" and text.strip():
+        types = get_types_from_msg(text, name)
+    else:
+        humble = get_typestore(Stores.ROS2_HUMBLE)
+        if name not in humble.fielddefs:
+            raise ValueError(f"no usable definition of {name} (definition encoding {encoding!r})")
+        types = dict(humble.fielddefs)
+    try:
+        store.register(types)
+    except TypesysError:
+        store.register({typ: d for typ, d in types.items() if typ not in store.fielddefs})
+
+
 class McapLog(MessageLog):
     """An open MCAP file behind the :class:`MessageLog` interface."""
 
@@ -247,32 +268,12 @@ class McapLog(MessageLog):
 
     def _typename(self, schema: Any) -> str:
         """Register a schema's types once; return its message type name."""
-        from rosbags.typesys import (
-            Stores,
-            TypesysError,
-            get_types_from_msg,
-            get_typestore,
-        )
-
         if schema is None:
             raise ValueError("the channel has no schema: the message type is unknown")
         if schema.id in self._registered:
             return self._registered[schema.id]
-        store = self.typestore()
         name = normalize_msgtype(schema.name)
-        text = schema.data.decode()
-        if schema.encoding == "ros2msg" and text.strip():
-            types = get_types_from_msg(text, name)
-        else:  # no (or an IDL) definition in the file: the standard ROS 2 one, if the type is standard
-            humble = get_typestore(Stores.ROS2_HUMBLE)
-            if name not in humble.fielddefs:
-                raise ValueError(f"no usable definition of {name} (schema encoding {schema.encoding!r})")
-            types = dict(humble.fielddefs)
-        try:
-            store.register(types)
-        except TypesysError:
-            # Another schema defined some of these types differently: keep the first definitions.
-            store.register({typ: d for typ, d in types.items() if typ not in store.fielddefs})
+        register_definition(self.typestore(), name, schema.encoding, schema.data.decode())
         self._registered[schema.id] = name
         return name
 
@@ -313,4 +314,4 @@ def _claims(path: Path) -> bool:
     return path.suffix == ".mcap" and not path.is_dir() and not _in_rosbag2_folder(path)
 
 
-__all__ = ["McapLog", "McapSource", "normalize_msgtype"]
+__all__ = ["McapLog", "McapSource", "normalize_msgtype", "register_definition"]

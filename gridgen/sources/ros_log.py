@@ -4,7 +4,7 @@ A backend (:class:`MessageLog`) lists topics and yields raw messages; :class:`Ro
 PointCloud2 messages into :class:`~gridgen.frame.Frame` objects. The sweep topic is the only
 PointCloud2 topic, or the busiest one. Poses come from the ``nav_msgs/Odometry`` topic named in the
 options (chained through tf), else from the tf tree when the log has a moving ``/tf``, else from its
-only Odometry topic; a log with none of these needs ``poses="identity"`` or ``"lidar-odometry"``. The
+only Odometry topic; a log with none of these needs ``poses="identity"`` or ``"icp"``. The
 fixed frame is the option's, or the root of the cloud frame's tf tree (``odom``, ``map``, ...). A
 sweep's pose is T_fixed<-cloud frame at its header stamp, interpolated between tf samples.
 """
@@ -30,7 +30,7 @@ from gridgen.sources.tf import TfBuffer, TfError, TfExtrapolationError, frame_na
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 TFMESSAGE = "tf2_msgs/msg/TFMessage"
 ODOMETRY = "nav_msgs/msg/Odometry"
-POSE_FLAGS = "--poses identity, --odometry-topic TOPIC or --poses lidar-odometry"
+POSE_FLAGS = "--poses identity, --odom-topic TOPIC or --poses icp"
 
 
 @dataclass(frozen=True)
@@ -214,7 +214,7 @@ class RosLogSource(LogSource):
     def read_frames(self, on_error: FrameErrorHandler = raise_error) -> Iterator[Frame]:
         """Sweeps of the PointCloud2 topic in log order, each with its pose in the fixed frame.
 
-        With ``poses="lidar-odometry"`` the conversion replaces the poses by an ICP estimate (gridgen.icp).
+        With ``poses="icp"`` the conversion replaces the poses by an ICP estimate (gridgen.icp).
         """
         sweeps = self._sweeps(on_error)
         return sweeps
@@ -291,7 +291,7 @@ class RosLogSource(LogSource):
     def pose_source(self, log: MessageLog, topics: dict[str, Topic]) -> PoseSource:
         """Where the sweeps' poses come from, following ``options.poses`` and the topics at hand."""
         opts = self.options
-        if opts.poses in ("identity", "lidar-odometry"):  # the log's own poses are not used
+        if opts.poses in ("identity", "icp"):  # the log's own poses are not used
             return PoseSource(self.path, None, None, opts.poses)
         tf_topics = sorted(t.name for t in topics.values() if t.msgtype == TFMESSAGE)
         odom_topics = sorted(t.name for t in topics.values() if t.msgtype == ODOMETRY)
@@ -308,7 +308,7 @@ class RosLogSource(LogSource):
                 raise ReaderError(
                     self.path,
                     f"{what} and {len(odom_topics)} {ODOMETRY} topics ({', '.join(odom_topics)}): "
-                    "choose one with --odometry-topic",
+                    "choose one with --odom-topic",
                 )
             if not odom_topics:
                 raise ReaderError(

@@ -3,6 +3,10 @@
 rosbags' AnyReader reads all three storages and normalises ROS 1 types to their ROS 2 names, so one
 :class:`~gridgen.sources.ros_log.RosLogSource` serves both formats. Message definitions come from the
 log; a log without them (rosbag2 before Iron) is decoded with the ROS 1 Noetic or ROS 2 Humble types.
+
+Logs cut short yield what is intact: a ROS 1 bag without its index is read record by record (the
+complete messages of a cut last chunk included, decompressed as far as whole blocks go), a cut MCAP
+storage up to the damage, and a cut ``.db3`` page by page (:mod:`gridgen.sources.sqlite_pages`).
 """
 
 from __future__ import annotations
@@ -16,7 +20,16 @@ from typing import Any
 
 from gridgen.errors import ReaderError
 from gridgen.sources import register_source
-from gridgen.sources.ros_log import MessageLog, RosLogSource, Skipped, Topic, check_log_file, describe_error
+from gridgen.sources.mcap_file import register_definition
+from gridgen.sources.ros_log import (
+    MessageLog,
+    RosLogSource,
+    Skipped,
+    Topic,
+    check_log_file,
+    describe_error,
+)
+from gridgen.sources.sqlite_pages import PageError, SqlitePages
 
 
 class RosbagsLog(MessageLog):
@@ -154,7 +167,14 @@ class Rosbag2Source(RosLogSource):
         return sorted(p.parent for p in root.rglob("metadata.yaml") if cls.detect(p.parent))
 
     def open_log(self) -> MessageLog:
-        """The folder opened with rosbags; a damaged (cut short) MCAP storage is read up to the damage."""
+        """The folder opened with rosbags; a cut-short MCAP or SQLite storage is read up to the damage.
+
+        A ``.db3`` shorter than its database is never handed to SQLite (which reads the missing pages
+        as zeros): its intact messages are read page by page (:class:`Rosbag2SqliteScan`).
+        """
+        databases = sorted(self.path.glob("*.db3"))
+        if len(databases) == 1 and db3_truncated(databases[0]):
+            return Rosbag2SqliteScan(self.path, databases[0])
         try:
             return RosbagsLog(self.path, ros2=True)
         except ReaderError:
@@ -170,7 +190,7 @@ class Rosbag2Source(RosLogSource):
             return log
 
 
-__all__ = ["Rosbag1Source", "Rosbag2Source", "RosbagsLog"]
+__all__ = ["Rosbag1Source", "Rosbag2SqliteScan", "Rosbag2Source", "RosbagsLog", "db3_truncated"]
 
 
 class Ros1ScanLog(MessageLog):
@@ -196,6 +216,7 @@ class Ros1ScanLog(MessageLog):
         from rosbags.rosbag1.reader import Header, RecordType, decompressors, read_bytes, read_uint32
 
         size = self.path.stat().st_size
+        indexed = False
         with self.path.open("rb") as f:
             f.seek(13)  # past the magic
             while f.tell() < size:
@@ -203,9 +224,13 @@ class Ros1ScanLog(MessageLog):
                 try:
                     header = Header.read(f)
                     op = header.get_uint8("op")
-                    data = read_bytes(f, read_uint32(f))
+                    length = read_uint32(f)
+                    data = f.read(length) if op == RecordType.CHUNK else read_bytes(f, length)
                 except Exception as exc:
                     yield Skipped(f"record at byte {pos}: {describe_error(exc)}", final=True)
+                    return
+                if op == RecordType.CHUNK and len(data) < length:  # the last chunk, cut short
+                    yield from self._cut_chunk(header, data, length, pos)
                     return
                 if op == RecordType.CHUNK:
                     try:
@@ -216,9 +241,38 @@ class Ros1ScanLog(MessageLog):
                     yield from self._inner(io.BytesIO(raw), pos)
                 elif op in (RecordType.CONNECTION, RecordType.MSGDATA):
                     yield from self._inner(io.BytesIO(_record_bytes(header, data)), pos)
+                else:
+                    indexed = indexed or op == RecordType.CHUNK_INFO
+        if not indexed:
+            yield Skipped(f"the bag ends at byte {size}, before its index (cut short?)", final=True)
 
-    def _inner(self, chunk: io.BytesIO, pos: int) -> Iterator[Any]:
-        """The connection and message records inside one chunk (damage: one Skipped, then the next chunk)."""
+    def _cut_chunk(self, header: Any, data: bytes, length: int, pos: int) -> Iterator[Any]:
+        """The complete records of a chunk cut short after ``len(data)`` of its ``length`` bytes, then
+        one final Skipped; a compressed chunk gives what its decompressor can make of the prefix."""
+        compression = header.get_string("compression")
+        try:
+            raw = decompress_prefix(compression, data)
+        except Exception as exc:
+            raw, problem = b"", f" ({describe_error(exc)})"
+        else:
+            problem = ""
+        read = 0
+        for item in self._inner(io.BytesIO(raw), pos, cut=True):
+            read += isinstance(item, tuple)
+            yield item
+        what = "" if compression == "none" else f"{compression}, {len(raw)} bytes decompressed, "
+        yield Skipped(
+            f"last chunk at byte {pos} cut short after {len(data)} of {length} bytes "
+            f"({what}{read} complete messages read from it){problem}",
+            final=True,
+        )
+
+    def _inner(self, chunk: io.BytesIO, pos: int, cut: bool = False) -> Iterator[Any]:
+        """The connection and message records inside one chunk (damage: one Skipped, then the next chunk).
+
+        ``cut``: the chunk's data ends early, so its last record may be incomplete: it ends the chunk
+        without a Skipped of its own.
+        """
         from rosbags.rosbag1.reader import Header, RecordType, normalize, read_bytes, read_uint32
         from rosbags.typesys.msg import normalize_msgtype as ros2_name
 
@@ -238,7 +292,8 @@ class Ros1ScanLog(MessageLog):
                 elif op == RecordType.MSGDATA:
                     yield "msg", header.get_uint32("conn"), header.get_time("time"), data
             except Exception as exc:
-                yield Skipped(f"chunk at byte {pos}: {describe_error(exc)}")
+                if not cut:
+                    yield Skipped(f"chunk at byte {pos}: {describe_error(exc)}")
                 return
 
     def topics(self) -> dict[str, Topic]:
@@ -275,6 +330,25 @@ class Ros1ScanLog(MessageLog):
         return self._typestore.deserialize_ros1(data, msgtype)
 
 
+def decompress_prefix(compression: str, data: bytes) -> bytes:
+    """As much of a ROS 1 chunk's data as the first ``len(data)`` compressed bytes give.
+
+    An incremental decompressor returns the output of every complete block it was fed (bz2 blocks of
+    up to 900 kB, LZ4 frame blocks of up to 64 kB); the rest of a cut block is lost.
+    """
+    if compression == "none":
+        return data
+    if compression == "bz2":
+        import bz2
+
+        return bz2.BZ2Decompressor().decompress(data)
+    if compression == "lz4":
+        from lz4.frame import LZ4FrameDecompressor
+
+        return LZ4FrameDecompressor().decompress(data)
+    raise ValueError(f"unknown chunk compression {compression!r}")
+
+
 def _record_bytes(header: Any, data: bytes) -> bytes:
     """A top-level record re-serialised (header, data), to be parsed like a record inside a chunk."""
     fields = b"".join(
@@ -282,3 +356,135 @@ def _record_bytes(header: Any, data: bytes) -> bytes:
         for name, value in header.items()
     )
     return len(fields).to_bytes(4, "little") + fields + len(data).to_bytes(4, "little") + data
+
+
+def db3_truncated(path: Path) -> bool:
+    """Whether a rosbag2 ``.db3`` is shorter than the database its header describes (cut short)."""
+    try:
+        pages = SqlitePages(path)
+    except ReaderError:
+        return False  # not SQLite at all: SQLite (via rosbags) says so
+    try:
+        return pages.truncated
+    finally:
+        pages.close()
+
+
+class Rosbag2SqliteScan(MessageLog):
+    """A rosbag2 folder whose ``.db3`` is cut short: its intact messages, then one final :class:`Skipped`.
+
+    Topics and definitions come from the database's own tables (which a recorder writes first); the
+    messages are those whose pages all lie in the file (:mod:`gridgen.sources.sqlite_pages`).
+    """
+
+    def __init__(self, folder: Path, db: Path) -> None:
+        self.path = folder
+        self.db = db
+        pages = SqlitePages(db)
+        try:
+            self._read(pages)
+        except (PageError, IndexError, ValueError, KeyError) as exc:
+            raise ReaderError(
+                folder, f"{db.name} is cut short and unreadable: {describe_error(exc)}"
+            ) from None
+        finally:
+            pages.close()
+        self._typestore: Any = None
+        self._registered: set[str] = set()
+
+    def _read(self, pages: SqlitePages) -> None:
+        """Topics, definitions and intact messages of the database; the damage described."""
+        tables = pages.schema()
+        known: set[int] = set()
+
+        def table(name: str) -> list[dict[str, Any]]:
+            root, names = tables[name]
+            walk = pages.walk(root)
+            known.update(walk.pages)
+            if walk.lost:
+                raise PageError(f"the {name} table is not wholly in the file")
+            return [dict(zip(names, values, strict=False)) | {names[0]: rowid} for rowid, values in walk.rows]
+
+        if "topics" not in tables or "messages" not in tables:
+            raise KeyError("no topics or messages table (not a rosbag2 database?)")
+        self.connections = {int(t["id"]): (str(t["name"]), str(t["type"])) for t in table("topics")}
+        definitions = table("message_definitions") if "message_definitions" in tables else []
+        self.definitions = {
+            str(d["topic_type"]): (str(d["encoding"]), str(d["encoded_message_definition"]))
+            for d in definitions
+        }
+        for name in tables.keys() - {"topics", "messages", "message_definitions"}:
+            known.update(pages.walk(tables[name][0]).pages)
+        root, names = tables["messages"]
+        if names[:4] != ["id", "topic_id", "timestamp", "data"]:
+            raise ValueError(f"unknown messages table layout {names}")
+        walk = pages.walk(root)
+        rows = dict(walk.rows)
+        if walk.lost:
+            for rowid, values in pages.orphan_rows(walk.lost, known | walk.pages):
+                rows.setdefault(rowid, values)
+        self.messages = sorted(
+            (int(v[2]), rowid, int(v[1]), v[3])
+            for rowid, v in rows.items()
+            if len(v) >= 4 and isinstance(v[1], int) and isinstance(v[2], int) and isinstance(v[3], bytes)
+        )
+        self.counts: dict[int, int] = {}
+        for _, _, cid, _ in self.messages:
+            self.counts[cid] = self.counts.get(cid, 0) + 1
+        self.expected = _metadata_counts(self.path)
+        total = sum(self.expected.values()) if self.expected else None
+        of = f" of {total}" if total is not None else ""
+        self.cut = (
+            f"{self.db.name} is cut short ({pages.size} of {pages.declared_pages * pages.page_size} bytes)"
+        )
+        self.damage = f"{len(self.messages)}{of} messages recovered from the intact pages"
+
+    def topics(self) -> dict[str, Topic]:
+        """Topics with their types and the number of messages recovered on each."""
+        out: dict[str, Topic] = {}
+        for cid, (name, msgtype) in self.connections.items():
+            old = out.get(name)
+            out[name] = Topic(name, msgtype, self.counts.get(cid, 0) + (old.count if old else 0))
+        return out
+
+    def raw_messages(self, topics: Collection[str]) -> Iterator[tuple[str, int, Any]]:
+        """(topic, log time, (msgtype, bytes)) in log-time order, then the cut as a final Skipped."""
+        wanted = {cid for cid, (name, _) in self.connections.items() if name in topics}
+        last = 0
+        for t_ns, _, cid, data in self.messages:
+            if cid in wanted:
+                last = t_ns
+                yield self.connections[cid][0], t_ns, (self.connections[cid][1], data)
+        lost = None
+        if self.expected:
+            names = {self.connections[cid][0] for cid in wanted}
+            got = sum(self.counts.get(cid, 0) for cid in wanted)
+            lost = max(0, sum(self.expected.get(name, 0) for name in names) - got)
+        yield "", last, Skipped(self.cut, final=True, lost=lost)
+
+    def decode(self, topic: str, raw: Any) -> Any:
+        """The CDR message deserialised with the database's definition of its type (else ROS 2 Humble's)."""
+        from rosbags.typesys import Stores, get_typestore
+
+        msgtype, data = raw
+        if self._typestore is None:
+            self._typestore = get_typestore(Stores.EMPTY)
+        if msgtype not in self._registered:
+            encoding, text = self.definitions.get(msgtype, ("", ""))
+            register_definition(self._typestore, msgtype, encoding, text)
+            self._registered.add(msgtype)
+        return self._typestore.deserialize_cdr(data, msgtype)
+
+
+def _metadata_counts(folder: Path) -> dict[str, int]:
+    """Messages per topic that ``metadata.yaml`` says the recording holds (empty when it cannot say)."""
+    from ruamel.yaml import YAML
+
+    try:
+        info = YAML(typ="safe").load((folder / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        return {
+            str(t["topic_metadata"]["name"]): int(t["message_count"])
+            for t in info["topics_with_message_count"]
+        }
+    except Exception:
+        return {}
