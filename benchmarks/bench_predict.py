@@ -2,8 +2,9 @@
 
     python benchmarks/bench_predict.py [--work bench_predict] [--seed 1] [--models prednet,prednet_taa]
 
-Builds the benchmark with the project's own commands: ``gridgen synth`` (``--train 8 --val 2 --test 3``
-drives of ``--frames 310`` sweeps, so the test drives hold 30 non-overlapping windows of 5 + 25 frames),
+Builds the benchmark with the project's own commands: ``gridgen synth`` (``--train 8 --val 2 --test 6``
+drives of ``--frames 310`` sweeps, so the test drives hold 60 non-overlapping windows of 5 + 25 frames:
+with 30, the 95 % interval of IS at 2.5 s is about ±3, as wide as the differences it has to separate),
 ``gridgen convert``, then for each model ``train-models fit --preset cpu`` and ``train-models evaluate``
 (which scores persistence, ego_persistence and flow on the same windows), and ``train-models compare``.
 It prints the results table (IS, MSE, MOBBM ± 95 % CI over 0.1–1.5 s and at 2.5 s, training minutes),
@@ -81,7 +82,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1, help="World seed of the synthetic drives.")
     parser.add_argument("--train", type=int, default=8, help="Training drives.")
     parser.add_argument("--val", type=int, default=2, help="Validation drives.")
-    parser.add_argument("--test", type=int, default=3, help="Test drives.")
+    parser.add_argument("--test", type=int, default=6, help="Test drives (10 windows each).")
     parser.add_argument("--frames", type=int, default=310, help="Sweeps per drive.")
     parser.add_argument("--models", default=",".join(LEARNED), help="Comma-separated models to train.")
     parser.add_argument("--preset", default="cpu", help="Training preset of every model.")
@@ -127,7 +128,7 @@ def main() -> None:
         if not (report / "metrics.json").exists() or f"fit {model}" in times:
             times[f"evaluate {model}"] = run(
                 "train-models", "evaluate", "--checkpoint", str(run_dir), "--data", str(work / "shards"),
-                "--out", str(report),
+                "--out", str(report), *split,
             )  # fmt: skip
         reports.append(str(report))
     if not reports:  # the baselines alone, on the windows the preset would score
