@@ -116,17 +116,38 @@ def worker(args: argparse.Namespace) -> dict:
         return {**record, "peak_mib": peak / 2**20}
     step()  # warm-up
     wall, cpu = zip(*(step() for _ in range(args.repeats)), strict=True)
-    return {**record, "wall_s": statistics.median(wall), "cpu_s": statistics.median(cpu),
-            "threads": torch.get_num_threads()}
+    return {
+        **record,
+        "wall_s": statistics.median(wall),
+        "cpu_s": statistics.median(cpu),
+        "threads": torch.get_num_threads(),
+    }
 
 
 def run_one(name: str, args: argparse.Namespace) -> dict:
     """Time ``name`` in one fresh interpreter and measure its peak memory in another."""
     record: dict = {"model": name}
     for measure in ("time", "memory"):
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", name, "--measure", measure,
-               "--device", args.device, "--repeats", str(args.repeats), "--steps", str(args.steps),
-               "--size", str(args.size), "--n-context", str(args.n_context), "--threads", str(args.threads)]
+        cmd = [
+            sys.executable,
+            str(Path(__file__).resolve()),
+            "--worker",
+            name,
+            "--measure",
+            measure,
+            "--device",
+            args.device,
+            "--repeats",
+            str(args.repeats),
+            "--steps",
+            str(args.steps),
+            "--size",
+            str(args.size),
+            "--n-context",
+            str(args.n_context),
+            "--threads",
+            str(args.threads),
+        ]
         env = dict(os.environ)
         if measure == "memory":
             env["MALLOC_MMAP_THRESHOLD_"] = str(128 * 1024)

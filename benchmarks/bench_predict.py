@@ -10,8 +10,9 @@ with 30, the 95 % interval of IS at 2.5 s is about ±3, as wide as the differenc
 It prints the results table (IS, MSE, MOBBM ± 95 % CI over 0.1–1.5 s and at 2.5 s, training minutes),
 the standings of each model against persistence and its paired differences on the same windows, the same
 against plain ``prednet`` (the paper's claim), and the wall time of every step; the table, its CSV and
-the horizon plot are written to WORK/report.* (WORK/report_vs_prednet.* ranked against prednet). Steps whose outputs exist are reused (``--fresh`` redoes
-everything), so an interrupted benchmark continues where it stopped.
+the horizon plot are written to WORK/report.* (WORK/report_vs_prednet.* ranked against prednet). Steps
+whose outputs exist are reused (``--fresh`` redoes everything), so an interrupted benchmark continues where
+it stopped.
 """
 
 from __future__ import annotations

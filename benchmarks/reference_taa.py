@@ -133,8 +133,19 @@ class ReferenceTAAConv2d(nn.Module):
 class ReferenceTAAConvLSTMCell(nn.Module):
     """Per-gate input convs and TAAConv hidden transforms, full-size peepholes, forget bias +1."""
 
-    def __init__(self, in_channels: int, hidden: int, kernel: int, *, horizon: int, d_k: int, d_v: int,
-                 heads: int, size: tuple[int, int], forget_bias: float = 1.0) -> None:
+    def __init__(
+        self,
+        in_channels: int,
+        hidden: int,
+        kernel: int,
+        *,
+        horizon: int,
+        d_k: int,
+        d_v: int,
+        heads: int,
+        size: tuple[int, int],
+        forget_bias: float = 1.0,
+    ) -> None:
         super().__init__()
         self.forget_bias = forget_bias
         pad = kernel // 2
@@ -162,8 +173,15 @@ class ReferenceTAAConvLSTMCell(nn.Module):
 class ReferencePredNetTAA(nn.Module):
     """The reference's PredNet loop with TAAConvLSTM in the top layer, ``model(frames, n_context)``."""
 
-    def __init__(self, *, stack_sizes=(2, 48, 96, 192), input_size=(128, 128), heads: int = 4,
-                 horizon: int = 4, pixel_max: float = 1.0) -> None:
+    def __init__(
+        self,
+        *,
+        stack_sizes=(2, 48, 96, 192),
+        input_size=(128, 128),
+        heads: int = 4,
+        horizon: int = 4,
+        pixel_max: float = 1.0,
+    ) -> None:
         super().__init__()
         self.stack_sizes, self.horizon, self.pixel_max = tuple(stack_sizes), horizon, pixel_max
         n = len(stack_sizes)
@@ -178,9 +196,11 @@ class ReferencePredNetTAA(nn.Module):
                 self.a.append(nn.Conv2d(2 * channels, stack_sizes[layer + 1], 3, padding=1))
             else:
                 d = channels * 250 // 1000
-                self.cells.append(ReferenceTAAConvLSTMCell(
-                    2 * channels, channels, 3, horizon=horizon, d_k=d, d_v=d, heads=heads, size=size
-                ))
+                self.cells.append(
+                    ReferenceTAAConvLSTMCell(
+                        2 * channels, channels, 3, horizon=horizon, d_k=d, d_v=d, heads=heads, size=size
+                    )
+                )
             self.ahat.append(nn.Conv2d(channels, channels, 3, padding=1))
 
     def history(self, states: list[Tensor]) -> Tensor:

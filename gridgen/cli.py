@@ -138,7 +138,7 @@ def _pose_mode(poses: Enum) -> str:
     return poses.value
 
 
-def _config(config_file: Path | None, sets: list[str] | None, preset: str | None = None) -> GridConfig:
+def grid_config(config_file: Path | None, sets: list[str] | None, preset: str | None = None) -> GridConfig:
     """The grid configuration of the options; a ConfigError (a usage error) names the bad value."""
     return load_config(config_file, _parse_sets(sets), preset=preset)
 
@@ -309,7 +309,7 @@ def convert(
             typer.secho(f"  skipped  {message}", fg=typer.colors.YELLOW, err=True)
 
     with one_line_errors():
-        config = _config(config_file, sets, preset)
+        config = grid_config(config_file, sets, preset)
         if fmt is not None and fmt not in known_formats():
             raise UsageError(f"--format {fmt!r} is not a known format; known: {', '.join(known_formats())}")
         if address and executor is not Executor.ray:
@@ -472,7 +472,7 @@ def config(
 ) -> None:
     """Print the effective grid configuration (preset, file and --set applied) as TOML."""
     with one_line_errors():
-        cfg = _config(config_file, sets, preset)
+        cfg = grid_config(config_file, sets, preset)
     typer.echo(json.dumps(cfg.to_dict(), indent=2) if as_json else cfg.to_toml())
 
 

@@ -59,6 +59,7 @@ class StreamOptions:
     port: int = 8765
     policy: str = "drop"
     device: str = "auto"
+    grid: GridConfig = field(default_factory=GridConfig)  # as `gridgen convert --config/--preset` takes it
 
     def __post_init__(self) -> None:
         if self.rate < 0:
@@ -219,7 +220,7 @@ def stream(
     once per sweep of the log (processed, dropped or bad), ``on_sweep`` with every processed ``Sweep``.
     """
     log = open_log(log_path)
-    config = GridConfig()
+    config = options.grid
     predictor = load_predictor(checkpoint, options.horizon, options.device, config)
     from gridgen.convert import warm_up
 

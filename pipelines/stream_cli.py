@@ -12,6 +12,7 @@ from typing import Annotated
 
 import typer
 
+from gridgen.cli import ConfigOpt, PresetOpt, SetOpt, grid_config
 from gridgen.errors import GridgenError, one_line_errors
 
 TORCH_HINT = "gridgen stream needs the torch extra: pip install -e '.[torch]'"
@@ -45,6 +46,9 @@ def stream(
     ] = "drop",
     as_json: Annotated[bool, typer.Option("--json", help="Print the latency summary as JSON.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or summary.")] = False,
+    config_file: ConfigOpt = None,
+    sets: SetOpt = None,
+    preset: PresetOpt = None,
 ) -> None:
     """Replay a log sweep by sweep: update the grid, predict the next grids, publish both for Foxglove."""
     with one_line_errors():
@@ -58,7 +62,14 @@ def stream(
         from pipelines.stream import stream as run_stream
 
         options = StreamOptions(
-            rate=rate, horizon=horizon, out=out, serve=serve, host=host, port=port, policy=policy
+            rate=rate,
+            horizon=horizon,
+            out=out,
+            serve=serve,
+            host=host,
+            port=port,
+            policy=policy,
+            grid=grid_config(config_file, sets, preset),
         )
         bars: list = []
 

@@ -18,8 +18,9 @@ from typer.testing import CliRunner
 
 import models
 from gridgen.cli import app as gridgen_app
+from gridgen.config import load_config
 from gridgen.convert import ConvertOptions, convert
-from gridgen.shards import Shard, quantize_masses
+from gridgen.shards import Shard, dequantize_masses, quantize_masses
 from models.layers import GATE_ORDER
 from pipelines.cli import app as train_app
 from pipelines.predict import predict_shard
@@ -174,6 +175,30 @@ def test_the_command_prints_json_and_a_summary(drive, tmp_path):
     assert text.exit_code == 0 and "end_to_end_ms" in text.stdout and "wrote" in text.stdout
     quiet = cli(*base, "--out", str(tmp_path / "c.mcap"), "-q")
     assert quiet.exit_code == 0 and quiet.stdout == "" and (tmp_path / "c.mcap").stat().st_size > 1000
+
+
+def test_the_grid_configuration_options_are_converts(drive, tmp_path):
+    """--config, --set and --preset give the grids `gridgen convert` makes with the same options."""
+    from test_export import grid_array, read_mcap
+
+    (tmp_path / "grid.toml").write_text("[masses]\noccupied = 0.8\n")
+    config = load_config(tmp_path / "grid.toml", {"masses.free": 0.7})
+    options = ConvertOptions(output=tmp_path / "shards", config=config)
+    (expected,) = convert([drive["log"]], options, progress=False)
+    masses = dequantize_masses(Shard(expected.shard).masses())
+    assert not np.array_equal(masses, dequantize_masses(Shard(drive["shard"]).masses()))
+    base = [str(drive["log"]), "--checkpoint", str(drive["run"]), "--rate", "0", "--horizon", "1", "-q"]
+    grid = ["--config", str(tmp_path / "grid.toml"), "--set", "masses.free=0.7"]
+    done = cli(*base, "--out", str(tmp_path / "s.mcap"), *grid)
+    assert done.exit_code == 0, done.output
+    _, messages = read_mcap(tmp_path / "s.mcap", ["/grid/m_o", "/grid/m_f"])
+    for channel, topic in enumerate(("m_o", "m_f")):
+        streamed = np.stack([grid_array(g, topic) for _, g in messages[f"/grid/{topic}"]])
+        np.testing.assert_array_equal(streamed, masses[:, channel])
+    reference = cli(*base, "--out", str(tmp_path / "r.mcap"), "--preset", "reference")
+    assert reference.exit_code == 0, reference.output
+    bad = cli(*base, "--out", str(tmp_path / "b.mcap"), "--set", "masses.occupied=2")
+    assert bad.exit_code == 2 and "masses.occupied" in bad.output and "Traceback" not in bad.output
 
 
 @pytest.mark.parametrize(
