@@ -140,8 +140,10 @@ def summarize_scores(
     mobbm: Sequence[np.ndarray],
     train_horizon: int,
     period_s: float,
-) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(per-horizon summaries in report.py's layout, training-horizon mean/ci95/n) of mse, is, mobbm."""
+) -> tuple[dict[str, Any], dict[str, Any], dict[str, list[float]]]:
+    """(per-horizon summaries in report.py's layout, training-horizon mean/ci95/n of mse, is, mobbm, and
+    the per-window IS and MSE over the training horizon and at the last horizon, in window order: what
+    ``compare`` pairs two predictors scored on the same windows with)."""
     horizon_s = metrics.horizons_s(mse.shape[1], period_s)
     k = min(train_horizon, mse.shape[1])
 
@@ -149,6 +151,10 @@ def summarize_scores(
         mean, half, n = metrics.mean_ci95(values)
         return {"mean": mean, "ci95": half, "n": n}
 
+    windows = {}
+    for key, values in (("is", image_similarity), ("mse", mse)):
+        windows[f"{key}_train"] = values[:, :k].mean(axis=1)
+        windows[f"{key}_last"] = values[:, -1]
     per_horizon = {
         "mse": metrics.summarize(mse, horizon_s),
         "is": metrics.summarize(image_similarity, horizon_s),
@@ -156,23 +162,11 @@ def summarize_scores(
     }
     training = {
         "frames": k,
-        "mse": stat(mse[:, :k].mean(axis=1)),
-        "is": stat(image_similarity[:, :k].mean(axis=1)),
+        "mse": stat(windows["mse_train"]),
+        "is": stat(windows["is_train"]),
         "mobbm": stat(np.concatenate(list(mobbm[:k])) if k else np.zeros(0)),
     }
-    return per_horizon, training
-
-
-def per_window(scores: Scores, train_horizon: int) -> dict[str, list[float]]:
-    """IS and MSE of every window, over the training horizon and at the last horizon, in window order:
-    what ``compare`` pairs two predictors scored on the same windows with."""
-    mse, similarity, _ = scores.arrays()
-    k = min(train_horizon, mse.shape[1])
-    out = {}
-    for key, values in (("is", similarity), ("mse", mse)):
-        out[f"{key}_train"] = values[:, :k].mean(axis=1).tolist()
-        out[f"{key}_last"] = values[:, -1].tolist()
-    return out
+    return per_horizon, training, {key: v.tolist() for key, v in windows.items()}
 
 
 def paired_differences(
@@ -281,11 +275,15 @@ def evaluate(
     scores, example = score_windows(predictors, loader, n_context, resolution, dev, similarity)
     per_model, summaries = {}, {}
     for p in predictors:
-        per_model[p.name], training = summarize_scores(
+        per_model[p.name], training, windows = summarize_scores(
             *scores[p.name].arrays(), config.window - n_context, period
         )
-        summaries[p.name] = {"n_params": p.n_params, "baseline": p.baseline, "training_horizon": training}
-        summaries[p.name]["per_window"] = per_window(scores[p.name], config.window - n_context)
+        summaries[p.name] = {
+            "n_params": p.n_params,
+            "baseline": p.baseline,
+            "training_horizon": training,
+            "per_window": windows,
+        }
     meta = {
         "model": main.name,
         "model_kwargs": config.model_kwargs if checkpoint is not None else {},
