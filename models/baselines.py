@@ -31,7 +31,7 @@ import torch.nn as nn
 
 from models._registry import register_model
 from models.convlstm import check_frames
-from models.stepping import NotSteppable
+from models.stepping import NotSteppable, reads_future_poses
 
 
 class HeldState(NamedTuple):
@@ -111,22 +111,21 @@ class EgoPersistence(nn.Module):
 
     def begin(self, like: torch.Tensor) -> Any:
         """Refused: it needs the poses of the frames it predicts, which no online predictor has."""
-        raise NotSteppable(ONLINE_REFUSAL)
+        raise NotSteppable(reads_future_poses("ego_persistence"))
 
     def step(self, frame: torch.Tensor | None, state: Any) -> tuple[torch.Tensor, Any]:
         """Refused, as ``begin``."""
-        raise NotSteppable(ONLINE_REFUSAL)
-
-
-ONLINE_REFUSAL = "ego_persistence cannot predict online: it reads the poses of the frames it predicts"
+        raise NotSteppable(reads_future_poses("ego_persistence"))
 
 
 class FlowState(NamedTuple):
-    """Optical flow between steps: the grids taken in (at most ``window``), the flow of them once the
-    rollout starts, how many steps it has extrapolated, and its pending prediction."""
+    """Optical flow between steps: the pignistic images of the grids taken in (at most ``window``), the
+    flow of each consecutive pair of them, the last grid on the host, how many steps the rollout has
+    extrapolated past it, and its pending prediction."""
 
-    context: tuple[torch.Tensor, ...]
-    flow: torch.Tensor | None  # (B, H, W, 2)
+    images: tuple[torch.Tensor, ...]  # (B, H, W) uint8 each
+    flows: tuple[torch.Tensor, ...]  # (B, H, W, 2) each: images[k] → images[k + 1]
+    last: torch.Tensor | None  # (B, 2, H, W) float32 on the host
     ahead: int
     prediction: torch.Tensor
 
@@ -167,15 +166,15 @@ class OpticalFlow(nn.Module):
         self.params = (pyr_scale, levels, winsize, iterations, poly_n, poly_sigma, 0)
         self.window = window
 
+    def pair_flow(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(H, W, 2) Farnebäck flow from pignistic image ``a`` to ``b``, in cells (dx = column)."""
+        return _cv2().calcOpticalFlowFarneback(a, b, None, *self.params)
+
     def context_flow(self, context: np.ndarray) -> np.ndarray:
-        """(T_c, 2, H, W) context masses → (H, W, 2) flow per frame in cells, as OpenCV (dx = column)."""
-        cv2 = _cv2()
+        """(T_c, 2, H, W) context masses → (H, W, 2) mean flow per frame of its consecutive pairs."""
         images = [pignistic_u8(m) for m in context]
-        flows = [
-            cv2.calcOpticalFlowFarneback(a, b, None, *self.params)
-            for a, b in zip(images[:-1], images[1:], strict=False)
-        ]
-        return np.mean(flows, axis=0) if flows else np.zeros((*images[0].shape, 2), np.float32)
+        flows = [self.pair_flow(a, b) for a, b in zip(images[:-1], images[1:], strict=False)]
+        return mean_flow(flows, images[0].shape)
 
     def extrapolate(self, last: np.ndarray, flow: np.ndarray, k: int) -> np.ndarray:
         """``last`` (2, H, W) moved by k × ``flow``: dst(x) = last(x − k·flow(x)), nearest cell."""
@@ -208,28 +207,48 @@ class OpticalFlow(nn.Module):
 
     def begin(self, like: torch.Tensor) -> FlowState:
         """Prediction 0: the all-unknown grid; no context yet."""
-        return FlowState((), None, 0, torch.zeros_like(like))
+        return FlowState((), (), None, 0, torch.zeros_like(like))
 
     def step(self, frame: torch.Tensor | None, state: FlowState) -> tuple[torch.Tensor, FlowState]:
         """Take in ``frame`` (None: one more step past the last grid taken in) and predict the last grid
         taken in moved by k times the mean flow of the grids taken in, for the k-th step past it.
 
-        ``forward`` instead predicts the previous frame inside the context (predictions there are not
-        scored), so stepping gives its predictions from ``n_context`` on, and ``carry`` gives every one.
+        A new grid costs one pair's flow (the earlier pairs are kept). ``forward`` instead predicts the
+        previous frame inside the context (predictions there are not scored), so stepping gives its
+        predictions from ``n_context`` on, and ``carry`` gives every one.
         """
         if frame is not None:
-            state = FlowState((*state.context, frame.detach())[-self.window :], None, 0, state.prediction)
-        if not state.context:
+            state = self._take_in(frame, state)
+        if state.last is None:
             return state.prediction, state
-        last = state.context[-1]
-        host = torch.stack(state.context, dim=1).float().cpu().numpy()  # (B, T_c, 2, H, W)
-        flow = state.flow
-        if flow is None:
-            flow = torch.from_numpy(np.stack([self.context_flow(h) for h in host]))
+        last = state.last.numpy()
+        shape = last.shape[-2:]
         ahead = state.ahead + 1
-        out = np.stack([self.extrapolate(h[-1], f, ahead) for h, f in zip(host, flow.numpy(), strict=True)])
-        moved = torch.from_numpy(out).to(last.device, last.dtype)
-        return moved, FlowState(state.context, flow, ahead, moved)
+        out = np.stack(
+            [
+                self.extrapolate(last[b], mean_flow([f[b].numpy() for f in state.flows], shape), ahead)
+                for b in range(last.shape[0])
+            ]
+        )
+        moved = torch.from_numpy(out).to(state.prediction.device, state.prediction.dtype)
+        return moved, state._replace(ahead=ahead, prediction=moved)
+
+    def _take_in(self, frame: torch.Tensor, state: FlowState) -> FlowState:
+        """``state`` with ``frame`` as its newest grid: its image, the flow from the previous one, reset."""
+        host = frame.detach().float().cpu()
+        image = torch.from_numpy(np.stack([pignistic_u8(m) for m in host.numpy()]))
+        flows = state.flows
+        if state.images:
+            previous = state.images[-1].numpy()
+            pair = np.stack([self.pair_flow(a, b) for a, b in zip(previous, image.numpy(), strict=True)])
+            flows = (*flows, torch.from_numpy(pair))[-(self.window - 1) :] if self.window > 1 else ()
+        images = (*state.images, image)[-self.window :]
+        return FlowState(images, flows, host, 0, state.prediction)
+
+
+def mean_flow(flows: list[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
+    """The mean of ``flows`` (each (H, W, 2)), zero flow for none."""
+    return np.mean(flows, axis=0) if flows else np.zeros((*shape, 2), np.float32)
 
 
 @register_model(baseline=True, plot_style=("black", None))

@@ -39,6 +39,11 @@ class NotSteppable(ValueError):
     """A model that cannot predict one grid at a time (the message names it and says why)."""
 
 
+def reads_future_poses(name: str) -> str:
+    """Why model ``name``, which reads the poses of the frames it predicts, cannot run online."""
+    return f"{name} cannot predict online: it reads the poses of the frames it predicts"
+
+
 @runtime_checkable
 class Stepper(Protocol):
     """What every model in the zoo offers besides ``forward``: see the module notes."""

@@ -36,7 +36,7 @@ import models
 from gridgen.config import GridConfig
 from gridgen.errors import UsageError
 from gridgen.shards import Shard, ShardWriter, dequantize_masses
-from models.stepping import Stepper, predict_ahead
+from models.stepping import Stepper, predict_ahead, reads_future_poses
 from pipelines.checkpoint import load_trained, resolve_device
 from pipelines.data import model_masses
 
@@ -76,9 +76,7 @@ class OnlinePredictor:
         if horizon < 1:
             raise UsageError(f"horizon must be >= 1, got {horizon}")
         if name in models.names() and models.info(name).uses_poses:
-            raise UsageError(
-                f"model {name} cannot predict online: it reads the poses of the frames it predicts"
-            )
+            raise UsageError(reads_future_poses(name))
         if not isinstance(model, Stepper):
             raise UsageError(f"model {name} has no step API (begin/step), so it cannot predict online")
         self.model, self.name, self.horizon = model.eval(), name, horizon

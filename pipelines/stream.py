@@ -17,13 +17,14 @@ the grid then fuses fewer sweeps than the shard does) or waits its turn (``"queu
 sweep: ``grid_ms`` (the grid update), ``predict_ms`` (the rollout) and ``end_to_end_ms`` (from the sweep's
 arrival to its predictions published, waiting included). Reading the log is the sensor's part and not
 timed. Predicted grids are stamped at the sweep's time plus j + 1 frame periods (the median of the
-periods so far, 0.1 s before the second sweep), on topics ``/prediction/<model>/h<NN>``.
+last ``RECENT_PERIODS`` periods, 0.1 s before the second sweep), on topics ``/prediction/<model>/h<NN>``.
 """
 
 from __future__ import annotations
 
 import os
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +45,8 @@ from pipelines.predict import OnlinePredictor, model_grid_config, run_settings
 
 POLICIES = ("drop", "queue")
 DEFAULT_PERIOD_NS = 100_000_000
+RECENT_PERIODS = 50
+"""How many of the latest sweep-to-sweep periods the predictions' frame period is the median of."""
 TIMINGS = ("grid_ms", "predict_ms", "end_to_end_ms")
 
 
@@ -265,8 +268,8 @@ def _run(
 
     first_t: int | None = None
     start = busy_until = time.perf_counter()
-    times: list[int] = []
-    quantized = np.empty((2, config.grid.size, config.grid.size), np.uint8)
+    periods: deque[int] = deque(maxlen=RECENT_PERIODS)
+    last_t: int | None = None
     with np.errstate(all="ignore"):
         for index, frame in enumerate(posed_frames(log, skip)):
             if on_frame is not None:
@@ -285,13 +288,15 @@ def _run(
                 arrival = time.perf_counter()
             begin = max(arrival, time.perf_counter())
             step = builder.step(frame)
-            masses = quantize_masses(step.m_o, step.m_f, quantized).copy()
+            masses = quantize_masses(step.m_o, step.m_f)
             gridded = time.perf_counter()
             ahead = predictor(masses)
             predicted = time.perf_counter()
-            times.append(int(frame.t_ns))
-            period = int(np.median(np.diff(times))) if len(times) > 1 else DEFAULT_PERIOD_NS
             t = int(frame.t_ns)
+            if last_t is not None:
+                periods.append(t - last_t)
+            last_t = t
+            period = int(np.median(periods)) if periods else DEFAULT_PERIOD_NS
             writer.grid_frame("", ("world", "grid"), t, step.grid_pose, dequantize_masses(masses), res)
             for j, grid in enumerate(ahead):
                 writer.prediction(topics[j], t + (j + 1) * period, "grid", predicted_res, grid)
