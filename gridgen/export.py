@@ -41,6 +41,7 @@ import numpy as np
 
 from gridgen.dst import pignistic
 from gridgen.errors import GridgenError, ShardError
+from gridgen.geometry import matrix_to_quaternion
 from gridgen.shards import Shard, dequantize_masses
 
 INSTALL_HINT = "pip install -e '.[foxglove]'"
@@ -77,26 +78,9 @@ def require_foxglove() -> Any:
 
 
 def quaternion(rotation: np.ndarray) -> tuple[float, float, float, float]:
-    """(x, y, z, w) unit quaternion of a 3×3 rotation matrix (Shepperd's method, w ≥ 0)."""
-    r = np.asarray(rotation, dtype=np.float64)
-    trace = r[0, 0] + r[1, 1] + r[2, 2]
-    if trace > 0:
-        s = 2.0 * math.sqrt(1.0 + trace)
-        q = ((r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, 0.25 * s)
-    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
-        q = (0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s)
-    elif r[1, 1] > r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
-        q = ((r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s)
-    else:
-        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
-        q = ((r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s, (r[1, 0] - r[0, 1]) / s)
-    v = np.array(q)
-    v /= np.linalg.norm(v)
-    if v[3] < 0:
-        v = -v
-    return float(v[0]), float(v[1]), float(v[2]), float(v[3])
+    """(x, y, z, w) unit quaternion of a 3×3 rotation matrix (w ≥ 0), as Foxglove's messages take it."""
+    x, y, z, w = matrix_to_quaternion(rotation)
+    return float(x), float(y), float(z), float(w)
 
 
 def grid_cells(fields: Sequence[np.ndarray]) -> bytes:

@@ -206,13 +206,15 @@ def _covariance_kernel(points, keys, starts, ends, cell, radius):
     cov = np.zeros((n, 3, 3))
     count = np.zeros(n, dtype=np.int64)
     limit = radius * radius
+    s = np.zeros(3)
+    ss = np.zeros((3, 3))
     for i in range(n):
         px, py, pz = points[i, 0], points[i, 1], points[i, 2]
         cx = int(np.floor(px / cell))
         cy = int(np.floor(py / cell))
         cz = int(np.floor(pz / cell))
-        s = np.zeros(3)
-        ss = np.zeros((3, 3))
+        s[:] = 0.0
+        ss[:, :] = 0.0
         m = 0
         for dx in range(-1, 2):
             for dy in range(-1, 2):

@@ -122,10 +122,14 @@ class SqlitePages:
         """Whether the file is shorter than the database it holds (or ends inside a page)."""
         return self.size % self.page_size != 0 or self.pages_in_file < self.declared_pages
 
-    def page(self, number: int) -> bytes:
-        """Page ``number`` (1-based); PageError when it is not wholly in the file."""
+    def page_range(self, number: int) -> None:
+        """PageError unless page ``number`` (1-based) lies wholly in the file."""
         if not 1 <= number <= self.pages_in_file:
             raise PageError(f"page {number} is not in the file ({self.pages_in_file} whole pages)")
+
+    def page(self, number: int) -> bytes:
+        """Page ``number`` (1-based); PageError when it is not wholly in the file."""
+        self.page_range(number)
         start = (number - 1) * self.page_size
         return self.buf[start : start + self.page_size]
 
@@ -147,11 +151,12 @@ class SqlitePages:
             if next_page == 0 or next_page in seen:
                 raise PageError("overflow chain ends early")
             seen.add(next_page)
-            over = self.page(next_page)
+            self.page_range(next_page)
+            start = (next_page - 1) * self.page_size
             take = min(length - got, usable - 4)
-            parts.append(bytes(over[4 : 4 + take]))
+            parts.append(self.buf[start + 4 : start + 4 + take])  # one copy, not the page then the slice
             got += take
-            next_page = struct.unpack(">I", over[:4])[0]
+            next_page = struct.unpack(">I", self.buf[start : start + 4])[0]
         return b"".join(parts)
 
     def _header(self, number: int) -> tuple[bytes, int, int, int]:
@@ -162,13 +167,15 @@ class SqlitePages:
         cells = struct.unpack(">H", page[base + 3 : base + 5])[0]
         return page, kind, cells, base + (12 if kind in (0x02, 0x05) else 8)
 
-    def leaf_rows(self, number: int) -> tuple[list[Row], list[int], bool]:
+    def leaf_rows(
+        self, number: int, header: tuple[bytes, int, int, int] | None = None
+    ) -> tuple[list[Row], list[int], bool]:
         """The intact rows of one table-leaf page, the row ids of the others, and whether all cells parsed.
 
         PageError when the page itself is missing or no table leaf; a row whose overflow chain leaves the
         file is one of the others; a cell that does not parse ends the page (``False``).
         """
-        page, kind, cells, ptrs = self._header(number)
+        page, kind, cells, ptrs = header or self._header(number)
         if kind != TABLE_LEAF:
             raise PageError(f"page {number} is not a table leaf (type {kind:#x})")
         rows: list[Row] = []
@@ -197,10 +204,10 @@ class SqlitePages:
             try:
                 if number in out.pages:
                     raise PageError(f"page {number} is reached twice (a loop in the b-tree)")
-                page, kind, cells, ptrs = self._header(number)
+                page, kind, cells, ptrs = header = self._header(number)
                 out.pages.add(number)
                 if kind == TABLE_LEAF:
-                    rows, bad, whole = self.leaf_rows(number)
+                    rows, bad, whole = self.leaf_rows(number, header)
                     out.rows.extend(rows)
                     out.lost.extend((rowid, rowid) for rowid in bad)
                     if not whole:  # the cells after the one that does not parse
