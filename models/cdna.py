@@ -14,7 +14,7 @@ Prediction = mask_0 ∘ previous + Σ_k mask_k ∘ (kernel_k ⋆ previous), chan
 convex combination of moved copies of the previous grid, so it stays in [0, 1] (and keeps
 m_O + m_F ≤ 1) whenever its input does; it is clamped to [0, 1] against rounding. Mass moved in
 from beyond the border is zero (unknown), which is what an entering cell should be. Prediction 0
-is therefore the all-zero grid: the time loop (``models.convlstm.rollout``) feeds an all-zero
+is therefore the all-zero grid: the time loop (``models.stepping.unroll``) feeds an all-zero
 frame at step 0, and moving zeros gives zeros.
 
 Differences from Finn et al., kept deliberately: no action/state conditioning (our data has none),

@@ -20,8 +20,8 @@ parameters.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from typing import Any, TypeVar
+from collections.abc import Sequence
+from typing import Any
 
 import torch
 import torch.nn as nn
@@ -29,9 +29,7 @@ import torch.nn.functional as F
 
 from models._registry import register_model
 from models.layers import ConvLSTMCell, EvidentialHead, GlobalMotion, LSTMState, check_head, check_motion
-from models.stepping import Advancing, OneStepPredictor, unroll
-
-State = TypeVar("State")
+from models.stepping import OneStepPredictor, unroll
 
 
 def check_frames(frames: torch.Tensor, n_context: int, channels: int) -> None:
@@ -40,16 +38,6 @@ def check_frames(frames: torch.Tensor, n_context: int, channels: int) -> None:
         raise ValueError(f"frames must be (B, T, {channels}, H, W), got {tuple(frames.shape)}")
     if not 0 <= n_context <= frames.shape[1]:
         raise ValueError(f"n_context must be in [0, T={frames.shape[1]}], got {n_context}")
-
-
-def rollout(
-    advance: Callable[[torch.Tensor, State | None], tuple[torch.Tensor, State]],
-    frames: torch.Tensor,
-    n_context: int,
-) -> torch.Tensor:
-    """Unroll a one-step function ``advance(previous, state | None)``: teacher-forced on frames < n_context,
-    then fed its own output (``models.stepping.unroll`` of it)."""
-    return unroll(Advancing(advance), frames, n_context)
 
 
 LEGACY_GATE_ROWS = (0, 1, 3, 2)

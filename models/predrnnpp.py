@@ -5,7 +5,7 @@ run through ``len(hidden)`` causal LSTM layers with a gradient highway unit (GHU
 and second layer, and unfolded back by a 1×1 convolution, depth-to-space and a sigmoid, so outputs
 lie in (0, 1). The spatial memory M zigzags: it climbs the stack within a step and the top layer's
 M enters the bottom layer at the next step. The time loop, teacher forcing and prediction 0 (read
-from an all-zero frame with zero states) are those of ``models.convlstm.rollout``.
+from an all-zero frame with zero states) are those of ``models.stepping.unroll``.
 
 Causal LSTM (Wang et al. 2018, eq. 1; the paper's appendix), layer k, step t, input X (the patched
 grid for k = 1, else the layer below's H, or the GHU output Z for k = 2):

@@ -164,10 +164,3 @@ class OneStepPredictor:
         prediction, inner = self.advance(x, state.inner)  # type: ignore[attr-defined]
         prediction = prediction.to(x.dtype)
         return prediction, RecurrentState(inner, prediction)
-
-
-class Advancing(OneStepPredictor):
-    """A ``OneStepPredictor`` around a plain function ``advance(x, inner) -> (prediction, inner)``."""
-
-    def __init__(self, advance: Callable[[Tensor, Any], tuple[Tensor, Any]]) -> None:
-        self.advance = advance

@@ -7,8 +7,9 @@ import torch
 
 import models
 from models.cdna import CDNA, apply_kernels, composite
-from models.convlstm import ConvLSTM, rollout
+from models.convlstm import ConvLSTM
 from models.predrnnpp import GradientHighwayUnit, PredRNNPlusPlus, depth_to_space, space_to_depth
+from models.stepping import OneStepPredictor, unroll
 
 
 def n_params(module: torch.nn.Module) -> int:
@@ -186,11 +187,12 @@ def test_cdna_output_stays_in_unit_interval_and_mass_sum_bounded() -> None:
 
 
 def test_rollout_teacher_forces_context_then_feeds_back_predictions() -> None:
-    def plus_one(previous: torch.Tensor, state: int | None) -> tuple[torch.Tensor, int]:
-        return previous + 1, (state or 0) + 1
+    class PlusOne(OneStepPredictor):
+        def advance(self, previous: torch.Tensor, state: int | None) -> tuple[torch.Tensor, int]:
+            return previous + 1, (state or 0) + 1
 
     frames = torch.arange(6.0).view(1, 6, 1, 1, 1) * 10
-    out = rollout(plus_one, frames, n_context=3).flatten().tolist()
+    out = unroll(PlusOne(), frames, n_context=3).flatten().tolist()
     # 0: zero start; 1..3: frame t-1 + 1; 4, 5: own previous prediction + 1
     assert out == [1.0, 1.0, 11.0, 21.0, 22.0, 23.0]
 
