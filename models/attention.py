@@ -73,16 +73,6 @@ def history_lags(horizon: int, lags: str | Sequence[int] = "uniform") -> tuple[i
     return chosen
 
 
-def history_position(step: int, lag: int) -> int:
-    """Buffer position of the state ``lag`` steps before the query at ``step``.
-
-    Position 0 is the initial zero state, position s + 1 is h_s, and the query at step t is position t.
-    A lag reaching before h_0 repeats the oldest state produced so far (h_0); only step 0, which has
-    nothing but the zero state, attends to position 0.
-    """
-    return max(step - lag, min(step, 1))
-
-
 class RelativeMultiHeadAttention(nn.Module):
     """Multi-head attention with relative-position logits for ``gates`` independent transforms at once.
 
@@ -189,13 +179,18 @@ def _weighted_lag_attention(
 
 
 class TemporalState(NamedTuple):
-    """TAAConvLSTM state: (h, c), the next step's index, and keys/values of past states by buffer position."""
+    """TAAConvLSTM state: (h, c), the steps taken (counted up to 2, all the history rule tells apart) and the
+    keys/values of the last ``max(lags)`` hidden states, oldest first.
+
+    The window has the same length, and holds distinct tensors, from the first step on (early on, lags
+    reaching before h_0 read copies of h_0's), so a compiled step sees one state layout for the whole log.
+    """
 
     h: Tensor
     c: Tensor
-    step: int
-    keys: dict[int, Tensor]
-    values: dict[int, Tensor]
+    steps: int
+    keys: tuple[Tensor, ...]
+    values: tuple[Tensor, ...]
 
 
 class TAAConvLSTMCell(nn.Module):
@@ -247,20 +242,19 @@ class TAAConvLSTMCell(nn.Module):
         self.peepholes = Peepholes(hidden_channels, size)
 
     def zero_state(self, batch: int, height: int, width: int, *, like: Tensor) -> TemporalState:
-        """Zero (h, c) and an empty history."""
+        """Zero (h, c) and no history yet (the first step fills the window)."""
         zeros = like.new_zeros(batch, self.hidden_channels, height, width)
-        return TemporalState(zeros, zeros, 0, {}, {})
+        return TemporalState(zeros, zeros, 0, (), ())
 
     def forward(self, x: Tensor, state: TemporalState) -> TemporalState:
         """One step: attend from h_{t-1} to the chosen past states, then the LSTM update."""
         h = state.h
         b, _, height, width = h.shape
         q, k, v = self.attention.project(h)
-        step = state.step
-        keys, values = {**state.keys, step: k}, {**state.values, step: v}
-        picked = [history_position(step, lag) for lag in self.lags]
+        keys, values = self._window(state.keys, k, state.steps), self._window(state.values, v, state.steps)
+        picked = [-1 - lag for lag in self.lags]
         summed = self.attention.attend_history(
-            q, [keys[p] for p in picked], [values[p] for p in picked], self.lag_weights
+            q, [keys[i] for i in picked], [values[i] for i in picked], self.lag_weights
         )
         attn = self.attention.merge(summed, bias_scale=self.lag_weights.sum(-1))
         if self.hidden_conv is not None:
@@ -268,10 +262,18 @@ class TAAConvLSTMCell(nn.Module):
             attn = torch.cat([conv, attn.to(conv.dtype)], dim=2)
         pre = self.input_conv(x) + attn.reshape(b, GATES * self.hidden_channels, height, width)
         new = lstm_update(pre, state.c, self.peepholes, self.forget_bias)
-        oldest_needed = max(step + 1 - max(self.lags), 1)
-        keys = {p: t for p, t in keys.items() if p >= oldest_needed}
-        values = {p: t for p, t in values.items() if p >= oldest_needed}
-        return TemporalState(new.h, new.c, step + 1, keys, values)
+        return TemporalState(new.h, new.c, min(state.steps + 1, 2), keys[1:], values[1:])
+
+    def _window(self, history: tuple[Tensor, ...], latest: Tensor, steps: int) -> tuple[Tensor, ...]:
+        """The ``max(lags) + 1`` projections a step reads from, oldest first, ``latest`` (of h_{t-1}) last.
+
+        Step 0 has only the zero state and step 1 only h_0, so every lag reads ``latest`` there (as copies);
+        from step 2 on the window slides: lag τ reads the state τ steps back, or h_0 where that is earlier.
+        """
+        latest = latest.contiguous()  # a view into the q/k/v projection otherwise: one layout for every slot
+        if steps >= 2:
+            return (*history, latest)
+        return (*(latest.clone() for _ in range(max(self.lags))), latest)
 
 
 class SAAConvLSTMCell(nn.Module):

@@ -141,11 +141,15 @@ def relative_attention(
     ever materialising the (H·W)² relative tensor (a large saving when d_k is small, as in SAA).
     """
     row, col = relative_axis_logits(q, table_h, table_w, height, width)
+    logits = torch.cat([q, row, col], dim=-1) @ _with_cell_one_hot(k, height, width).transpose(-1, -2)
+    return F.softmax(logits, dim=-1) @ v
+
+
+def _with_cell_one_hot(k: Tensor, height: int, width: int) -> Tensor:
+    """Keys (..., H·W, d) followed by a one-hot of their row and of their column: (..., H·W, d + H + W)."""
     cells = torch.arange(height * width, device=k.device)
     where = torch.cat([F.one_hot(cells // width, height), F.one_hot(cells % width, width)], dim=-1)
-    where = where.to(k.dtype).expand(*k.shape[:-1], height + width)
-    logits = torch.cat([q, row, col], dim=-1) @ torch.cat([k, where], dim=-1).transpose(-1, -2)
-    return F.softmax(logits, dim=-1) @ v
+    return torch.cat([k, where.to(k.dtype).expand(*k.shape[:-1], height + width)], dim=-1)
 
 
 def relative_attention_over_frames(
@@ -162,14 +166,15 @@ def relative_attention_over_frames(
 
     ``q`` (..., H·W, d_k) scaled as for ``relative_attention``; ``k`` (..., L, H·W, d_k) and ``v``
     (..., L, H·W, d_v); ``weights`` broadcasts to (..., L). Each map gets its own softmax, but all L run
-    as one matmul against the L·H·W keys, the relative logits are computed once for all maps, and the
-    weighted sum over maps is folded into the value matmul
-    (Σ_l w_l·S_l·V_l = [S_1 … S_L]·[w_1·V_1; …; w_L·V_L]). Returns (..., H·W, d_v).
+    as one matmul against the L·H·W keys, with the relative logits riding along as in
+    ``relative_attention`` (computed once for all maps), and the weighted sum over maps is folded into the
+    value matmul (Σ_l w_l·S_l·V_l = [S_1 … S_L]·[w_1·V_1; …; w_L·V_L]). Returns (..., H·W, d_v).
     """
     lags, cells = k.shape[-3], k.shape[-2]
-    logits = (q @ k.flatten(-3, -2).transpose(-1, -2)).unflatten(-1, (lags, cells))  # (..., P, L, P)
-    logits = logits + relative_logits(q, table_h, table_w, height, width).unsqueeze(-2)
-    probs = F.softmax(logits, dim=-1)
+    row, col = relative_axis_logits(q, table_h, table_w, height, width)
+    keys = _with_cell_one_hot(k, height, width).flatten(-3, -2)  # (..., L·P, d + H + W)
+    logits = (torch.cat([q, row, col], dim=-1) @ keys.transpose(-1, -2)).unflatten(-1, (lags, cells))
+    probs = F.softmax(logits, dim=-1)  # (..., P, L, P): one softmax per map
     return probs.flatten(-2) @ (v * weights[..., :, None, None]).flatten(-3, -2)
 
 

@@ -16,6 +16,9 @@ The protocol (``Stepper``)
 * Every state is bounded: what a step keeps does not grow with the number of steps taken (TAA keeps the
   keys and values of the last ``max(lags) + 1`` hidden states), so a model can run over a log of any length.
 
+``AutocastStepper`` runs a stepper's steps under ``torch.autocast`` (bfloat16 matmuls and convolutions), and
+``models.compiled.CompiledStepper`` compiles them; both offer the same API, so the loops take either.
+
 ``forward(frames, n_context)`` is ``unroll``: ``begin``, then one ``step`` per frame, teacher forced on
 frames < n_context and fed back after. ``predict_ahead`` branches an H-frame rollout from a state without
 touching it; ``carry`` is the online loop over a log (teacher forced over frames 0 … t, and at every
@@ -164,3 +167,26 @@ class OneStepPredictor:
         prediction, inner = self.advance(x, state.inner)  # type: ignore[attr-defined]
         prediction = prediction.to(x.dtype)
         return prediction, RecurrentState(inner, prediction)
+
+
+class AutocastStepper:
+    """``inner``'s step API under ``torch.autocast(device_type, dtype)``: convolutions and matmuls in
+    ``dtype`` (bfloat16: AMX/AVX512-BF16 CPUs and GPUs run them several times faster), the rest as is.
+
+    Predictions come back as float32. They are not the float32 model's to rounding: a cell near one of
+    the model's sharp decisions can come out differently (see ``benchmarks/bench_stream.py``).
+    """
+
+    def __init__(self, inner: Stepper, device_type: str = "cpu", dtype: torch.dtype = torch.bfloat16) -> None:
+        self.inner, self.device_type, self.dtype = inner, device_type, dtype
+
+    def begin(self, like: Tensor) -> State:
+        """``inner.begin`` under autocast."""
+        with torch.autocast(self.device_type, dtype=self.dtype):
+            return self.inner.begin(like)
+
+    def step(self, frame: Tensor | None, state: State) -> tuple[Tensor, State]:
+        """``inner.step`` under autocast, the prediction as float32."""
+        with torch.autocast(self.device_type, dtype=self.dtype):
+            prediction, state = self.inner.step(frame, state)
+        return prediction.float(), state

@@ -186,6 +186,16 @@ def predict(
         "--online",
         help="Carry the model's state over the whole log (as `gridgen stream`): a rollout after every frame.",
     ),
+    compile: bool = typer.Option(
+        False,
+        "--compile",
+        help="With --online: compile the model's step (TorchInductor, frozen weights; needs a C++ compiler).",
+    ),
+    bf16: bool = typer.Option(
+        False,
+        "--bf16",
+        help="With --online: the model's convolutions in bfloat16 (autocast), as in the stream.",
+    ),
 ) -> None:
     """Write the model's predicted grids as a shard (see pipelines.predict for the frame layout)."""
     from pipelines.predict import predict_shard
@@ -200,6 +210,8 @@ def predict(
             stride=stride,
             device=device,
             online=online,
+            compile=compile,
+            bf16=bf16,
         )
     typer.echo(f"wrote {path}")
 

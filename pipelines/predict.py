@@ -36,7 +36,8 @@ import models
 from gridgen.config import GridConfig
 from gridgen.errors import UsageError
 from gridgen.shards import Shard, ShardWriter, dequantize_masses
-from models.stepping import Stepper, predict_ahead, reads_future_poses
+from models.compiled import CompiledStepper, CompileFailed
+from models.stepping import AutocastStepper, Stepper, carry, predict_ahead, reads_future_poses
 from pipelines.checkpoint import load_trained, resolve_device
 from pipelines.data import model_masses
 
@@ -61,6 +62,9 @@ class OnlinePredictor:
     """A model run one grid at a time over a log: ``predictor(masses)`` takes in the next grid (a shard's
     uint8 (2, H, W) masses, pooled and cropped as in training) and returns the next ``horizon`` grids,
     (horizon, 2, h, w) float32 clipped to [0, 1], predicted from the state carried over every grid so far.
+
+    With ``bf16`` the model's steps run under bfloat16 autocast (``models.stepping.AutocastStepper``); with
+    ``compile`` they run compiled (``models.compiled``), after ``warm_up`` has compiled them.
     """
 
     def __init__(
@@ -72,6 +76,8 @@ class OnlinePredictor:
         pool: int = 1,
         crop: int = 0,
         device: torch.device | str = "cpu",
+        compile: bool = False,
+        bf16: bool = False,
     ) -> None:
         if horizon < 1:
             raise UsageError(f"horizon must be >= 1, got {horizon}")
@@ -82,7 +88,28 @@ class OnlinePredictor:
         self.model, self.name, self.horizon = model.eval(), name, horizon
         self.pool, self.crop = pool, crop
         self.device = torch.device(device)
+        self.stepper: Stepper = AutocastStepper(model, self.device.type) if bf16 else model
+        if compile:
+            self.stepper = CompiledStepper(self.stepper)
         self.state: Any = None
+
+    def warm_up(self, size: int) -> None:
+        """Run the model on zero grids of a ``size``² shard before the first real one (with ``compile``:
+        compile it), so that no frame's timing holds that work; a model that cannot take these grids, or
+        a compile that fails, is refused in one line."""
+        like = self.grid(np.zeros((2, size, size), np.uint8))
+        try:
+            if isinstance(self.stepper, CompiledStepper):
+                self.stepper.warm_up(like, self.horizon)
+            else:
+                with torch.inference_mode():
+                    for _ in carry(self.stepper, [like] * 2, 2):
+                        pass
+        except CompileFailed as exc:
+            raise UsageError(f"--compile: model {self.name}: {exc}") from None
+        except ValueError as exc:
+            first = str(exc).strip().splitlines()[0]
+            raise UsageError(f"model {self.name} cannot take these {size}² grids ({first})") from None
 
     def grid(self, masses: np.ndarray) -> torch.Tensor:
         """(2, H, W) uint8 shard masses → the (1, 2, h, w) model input."""
@@ -94,9 +121,9 @@ class OnlinePredictor:
         """Take in one grid; the ``horizon`` grids after it."""
         frame = self.grid(masses)
         if self.state is None:
-            self.state = self.model.begin(frame)
-        _, self.state = self.model.step(frame, self.state)
-        ahead = predict_ahead(self.model, self.state, self.horizon)
+            self.state = self.stepper.begin(frame)
+        _, self.state = self.stepper.step(frame, self.state)
+        ahead = predict_ahead(self.stepper, self.state, self.horizon)
         return ahead[0].float().clamp(0, 1).cpu().numpy()
 
 
@@ -132,6 +159,8 @@ def predict_shard(
     device: str = "auto",
     batch_size: int = 4,
     online: bool = False,
+    compile: bool = False,
+    bf16: bool = False,
 ) -> Path:
     """Write ``out``: the predictions of the model in ``checkpoint`` for shard ``input`` (layout above)."""
     blocked = next((p for p in Path(out).parents if p.is_file()), None)
@@ -141,6 +170,9 @@ def predict_shard(
         raise UsageError(
             "--online carries the state over the whole log: --n-context and --stride do not apply"
         )
+    for flag, given in (("--compile", compile), ("--bf16", bf16)):
+        if given and not online:
+            raise UsageError(f"{flag} applies to the step that --online runs: give --online too")
     model, info = load_trained(checkpoint)
     dev = resolve_device(device)
     model.to(dev)
@@ -155,7 +187,10 @@ def predict_shard(
     if n < n_context:
         raise UsageError(f"{input}: {n} frames, fewer than n_context = {n_context}")
     if online:
-        predictor = OnlinePredictor(model, info["model_name"], horizon, pool=pool, crop=crop, device=dev)
+        predictor = OnlinePredictor(
+            model, info["model_name"], horizon, pool=pool, crop=crop, device=dev, compile=compile, bf16=bf16
+        )
+        predictor.warm_up(source.config.grid.size)
         starts = np.zeros(n, dtype=np.int64)
         ends = np.arange(n, dtype=np.int64)
     else:

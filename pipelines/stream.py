@@ -62,6 +62,8 @@ class StreamOptions:
     port: int = 8765
     policy: str = "drop"
     device: str = "auto"
+    compile: bool = False  # the model's step compiled (models.compiled), warmed up before the first sweep
+    bf16: bool = False  # the model's step under bfloat16 autocast (models.stepping.AutocastStepper)
     grid: GridConfig = field(default_factory=GridConfig)  # as `gridgen convert --config/--preset` takes it
 
     def __post_init__(self) -> None:
@@ -184,9 +186,17 @@ class Publisher:
             self.server.stop()
 
 
-def load_predictor(checkpoint: str | Path, horizon: int, device: str, config: GridConfig) -> OnlinePredictor:
-    """The checkpoint's model as an ``OnlinePredictor`` for grids of ``config``, warmed up once; a model
-    that cannot run online, or not on these grids, is refused in one line."""
+def load_predictor(
+    checkpoint: str | Path,
+    horizon: int,
+    device: str,
+    config: GridConfig,
+    *,
+    compile: bool = False,
+    bf16: bool = False,
+) -> OnlinePredictor:
+    """The checkpoint's model as an ``OnlinePredictor`` for grids of ``config``, warmed up (and compiled,
+    with ``compile``) once; a model that cannot run online, or not on these grids, is refused in one line."""
     model, info = load_trained(checkpoint)
     dev = resolve_device(device)
     _, _, pool, crop = run_settings(info)
@@ -194,17 +204,20 @@ def load_predictor(checkpoint: str | Path, horizon: int, device: str, config: Gr
         raise UsageError(
             f"{checkpoint}: the run's pool = {pool}, crop = {crop} do not fit {config.grid.size}² grids"
         )
-    predictor = OnlinePredictor(model.to(dev), info["model_name"], horizon, pool=pool, crop=crop, device=dev)
-    size = config.grid.size
+    predictor = OnlinePredictor(
+        model.to(dev),
+        info["model_name"],
+        horizon,
+        pool=pool,
+        crop=crop,
+        device=dev,
+        compile=compile,
+        bf16=bf16,
+    )
     try:
-        warm = OnlinePredictor(predictor.model, predictor.name, 2, pool=pool, crop=crop, device=dev)
-        warm(np.zeros((2, size, size), np.uint8))
-        warm(np.zeros((2, size, size), np.uint8))
-    except ValueError as exc:
-        first = str(exc).strip().splitlines()[0]
-        raise UsageError(
-            f"{checkpoint}: model {predictor.name} cannot take these {size}² grids ({first})"
-        ) from None
+        predictor.warm_up(config.grid.size)
+    except UsageError as exc:
+        raise UsageError(f"{checkpoint}: {exc}") from None
     return predictor
 
 
@@ -224,7 +237,9 @@ def stream(
     """
     log = open_log(log_path)
     config = options.grid
-    predictor = load_predictor(checkpoint, options.horizon, options.device, config)
+    predictor = load_predictor(
+        checkpoint, options.horizon, options.device, config, compile=options.compile, bf16=options.bf16
+    )
     from gridgen.convert import warm_up
 
     warm_up(config)  # the kernels compile (or load) before the first sweep, not inside its timing

@@ -44,6 +44,22 @@ def stream(
     policy: Annotated[
         str, typer.Option("--policy", help="A sweep arriving while one is processed: drop (counted) | queue.")
     ] = "drop",
+    compile: Annotated[
+        bool,
+        typer.Option(
+            "--compile",
+            help="Compile the model's step (TorchInductor, frozen weights) before the first sweep: faster "
+            "sweeps after a warm-up of tens of seconds; needs a C++ compiler on the CPU.",
+        ),
+    ] = False,
+    bf16: Annotated[
+        bool,
+        typer.Option(
+            "--bf16",
+            help="Run the model's convolutions in bfloat16 (autocast): with --compile about 1.7× faster on "
+            "CPUs with AMX/AVX512-BF16; predictions as good, not identical to float32's.",
+        ),
+    ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the latency summary as JSON.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar or summary.")] = False,
     config_file: ConfigOpt = None,
@@ -69,6 +85,8 @@ def stream(
             host=host,
             port=port,
             policy=policy,
+            compile=compile,
+            bf16=bf16,
             grid=grid_config(config_file, sets, preset),
         )
         bars: list = []

@@ -39,3 +39,14 @@ def kitti_copy(synth_kitti_root, tmp_path) -> Path:
 def drive_dirs(root: Path) -> list[Path]:
     """The ``*_drive_*_sync`` folders below ``root``, sorted."""
     return sorted(p for p in root.rglob("*_drive_*_sync") if p.is_dir())
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Torch on one thread for the test (timings and compiled kernels as on a loaded CI machine)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -17,7 +17,6 @@ from models.attention import (
     TAAConvLSTMCell,
     TemporalState,
     history_lags,
-    history_position,
 )
 from models.layers import ConvLSTMCell, relative_attention, relative_logits
 
@@ -120,6 +119,15 @@ def test_recent_and_explicit_lags():
             history_lags(*bad)
 
 
+def history_position(step: int, lag: int) -> int:
+    """The history rule, stated on buffer positions: the state ``lag`` steps before the query at ``step``.
+
+    Position 0 is the initial zero state, position s + 1 is h_s, and the query at step t is position t. A lag
+    reaching before h_0 repeats the oldest state produced so far (h_0); only step 0 attends to position 0.
+    """
+    return max(step - lag, min(step, 1))
+
+
 def test_history_positions_repeat_the_oldest_state_early_on():
     lags = history_lags(4)
     # position 0 is the zero initial state, position s + 1 is h_s, the query at step t is position t
@@ -135,39 +143,44 @@ def _taa_cell(**kw) -> TAAConvLSTMCell:
     return TAAConvLSTMCell(6, 8, size=(3, 4), heads=2, d_k=3, d_v=4, horizon=4, **kw).double()
 
 
-def _state_at(cell: TAAConvLSTMCell, step: int, seed: int = 0) -> TemporalState:
-    """A hand-made state for ``step`` with random keys/values at every earlier buffer position."""
+def _state_at(cell: TAAConvLSTMCell, seed: int = 0) -> TemporalState:
+    """A hand-made steady-state (step ≥ 2) state with random keys/values in every window slot."""
     g = torch.Generator().manual_seed(seed)
     h = torch.randn(1, 8, 3, 4, generator=g, dtype=torch.float64)
     q, k, v = cell.attention.project(h)
-    keys = {p: torch.randn(k.shape, generator=g, dtype=k.dtype) for p in range(step)}
-    values = {p: torch.randn(v.shape, generator=g, dtype=v.dtype) for p in range(step)}
-    return TemporalState(h, torch.randn(h.shape, generator=g, dtype=h.dtype), step, keys, values)
+    span = max(cell.lags)
+    keys = tuple(torch.randn(k.shape, generator=g, dtype=k.dtype) for _ in range(span))
+    values = tuple(torch.randn(v.shape, generator=g, dtype=v.dtype) for _ in range(span))
+    return TemporalState(h, torch.randn(h.shape, generator=g, dtype=h.dtype), 2, keys, values)
 
 
-@pytest.mark.parametrize("lags, step", [("uniform", 20), ("uniform", 5), ("recent", 20), ("recent", 2)])
-def test_taa_reads_exactly_the_chosen_past_states(lags, step):
+@pytest.mark.parametrize("lags", ["uniform", "recent"])
+def test_taa_reads_exactly_the_chosen_past_states(lags):
     cell = _taa_cell(lags=lags).eval()
     x = torch.randn(1, 6, 3, 4, dtype=torch.float64)
-    state = _state_at(cell, step)
-    picked = {history_position(step, lag) for lag in cell.lags}
+    state = _state_at(cell)
+    span = len(state.keys)
+    picked = {span - lag for lag in cell.lags}  # slot span - τ holds the state τ steps before the query
     base = cell(x, state).h
-    for p in range(step):
-        keys = dict(state.keys)
-        keys[p] = keys[p] + torch.randn(keys[p].shape, dtype=keys[p].dtype)  # (a constant would cancel)
-        changed = cell(x, state._replace(keys=keys)).h
-        assert torch.equal(base, changed) != (p in picked), f"position {p}, picked {sorted(picked)}"
+    for slot in range(span):
+        keys = list(state.keys)
+        keys[slot] = keys[slot] + torch.randn(keys[slot].shape, dtype=keys[slot].dtype)  # (not a constant)
+        changed = cell(x, state._replace(keys=tuple(keys))).h
+        assert torch.equal(base, changed) != (slot in picked), f"slot {slot}, picked {sorted(picked)}"
 
 
-def test_taa_keeps_only_the_history_it_will_need():
+def test_taa_state_keeps_one_layout_from_the_first_step():
+    """A fixed-length window of distinct tensors, a saturating step count: a compiled step sees one state."""
     cell = _taa_cell().eval()
     x = torch.randn(1, 6, 3, 4, dtype=torch.float64)
     state = cell.zero_state(1, 3, 4, like=x)
     with torch.no_grad():
-        for _ in range(30):
+        for step in range(30):
             state = cell(x, state)
-    assert state.step == 30
-    assert sorted(state.keys) == list(range(30 - 9, 30))  # step 30 needs positions 21 … 29, then its own
+            assert state.steps == min(step + 1, 2)
+            assert len(state.keys) == len(state.values) == 9  # max(lags): the next step adds its own
+            held = [id(t) for t in (*state.keys, *state.values)]
+            assert len(set(held)) == len(held)
 
 
 @pytest.mark.parametrize("lags", ["uniform", "recent"])
@@ -209,11 +222,11 @@ def test_taa_attention_equals_the_per_lag_merge_then_weighted_sum():
     with torch.no_grad():
         cell.lag_weights.copy_(torch.randn(cell.lag_weights.shape))
         cell.attention.merge_bias.copy_(torch.randn(cell.attention.merge_bias.shape))
-    state = _state_at(cell, 20)
+    state = _state_at(cell)
     att = cell.attention
     q, _, _ = att.project(state.h)
-    picked = [history_position(20, lag) for lag in cell.lags]
-    keys, values = [state.keys[p] for p in picked], [state.values[p] for p in picked]
+    keys = [state.keys[len(state.keys) - lag] for lag in cell.lags]
+    values = [state.values[len(state.values) - lag] for lag in cell.lags]
     fused = att.merge(att.attend_history(q, keys, values, cell.lag_weights), cell.lag_weights.sum(-1))
     slow = 0
     for lag, (k, v) in enumerate(zip(keys, values, strict=True)):

@@ -17,6 +17,18 @@ from models.layers import HEADS, EvidentialHead
 
 SIZE = (32, 32)
 STEPS = 6
+TINY_PREDNET = {
+    "stack_sizes": [2, 4, 8],
+    "r_stack_sizes": [4, 4, 8],
+    "a_filter_sizes": [3, 3],
+    "ahat_filter_sizes": [3, 3, 3],
+    "r_filter_sizes": [3, 3, 3],
+    "input_size": [64, 64],
+    "head": "evidential",
+    "motion": True,
+    "blend": True,
+}
+"""A three-layer PredNet in the cpu preset's style (evidential head, motion, blend), quick to compile."""
 N_CONTEXT = 3
 PREDNETS = ("prednet", "prednet_taa", "prednet_saa")  # the paper's models, which must be registered
 ERROR_MODE = [n for n in models.names() if models.info(n).error_mode]

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 from mcap.reader import make_reader
+from test_models import TINY_PREDNET
 from typer.testing import CliRunner
 
 import models
@@ -28,17 +29,6 @@ from pipelines.stream import StreamOptions, stream
 
 FRAMES = 12
 HORIZON = 3
-TINY_PREDNET = {
-    "stack_sizes": [2, 4, 8],
-    "r_stack_sizes": [4, 4, 8],
-    "a_filter_sizes": [3, 3],
-    "ahat_filter_sizes": [3, 3, 3],
-    "r_filter_sizes": [3, 3, 3],
-    "input_size": [64, 64],
-    "head": "evidential",
-    "motion": True,
-    "blend": True,
-}
 
 
 @pytest.fixture(scope="module")
@@ -72,11 +62,8 @@ def drive(tmp_path_factory):
 
 
 @pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+def one_thread(one_torch_thread):
+    """Every test here on one torch thread."""
 
 
 def run_stream(drive, tmp_path, **kw):
@@ -253,6 +240,64 @@ def test_train_models_predict_online_refuses_window_options(drive, tmp_path):
     assert done.exit_code == 2 and "--online carries the state" in done.output
     done = CliRunner().invoke(train_app, [*args, "--online", "--horizon", "2"])
     assert done.exit_code == 0 and len(Shard(tmp_path / "p.h5")) == FRAMES * 2
+
+
+def test_compile_gives_the_eager_predictions_on_both_commands(drive, tmp_path, monkeypatch):
+    """``gridgen stream --compile`` publishes, and ``predict --online --compile`` stores, what the eager
+    step does (to float rounding: the stored uint8 masses within one step); a missing C++ compiler and
+    --compile without --online are refused in one line."""
+    from test_export import grid_array, read_mcap
+
+    topics = [f"/prediction/prednet/h{j:02d}" for j in range(1, HORIZON + 1)]
+    base = [str(drive["log"]), "--checkpoint", str(drive["run"]), "--rate", "0", "--horizon", str(HORIZON)]
+    published = []
+    for name, flags in (("eager", []), ("compiled", ["--compile"])):
+        done = cli(*base, "--out", str(tmp_path / f"{name}.mcap"), "-q", *flags)
+        assert done.exit_code == 0, done.output
+        _, messages = read_mcap(tmp_path / f"{name}.mcap", topics)
+        published.append(np.stack([[grid_array(g, "m_o") for _, g in messages[t]] for t in topics]))
+    assert published[0].std() > 0
+    np.testing.assert_allclose(published[1], published[0], atol=1e-4)
+
+    args = ["predict", "--checkpoint", str(drive["run"]), "--input", drive["shard"], "--online"]
+    args += ["--horizon", str(HORIZON)]
+    eager = Shard(
+        predict_shard(drive["run"], drive["shard"], tmp_path / "e.h5", horizon=HORIZON, online=True)
+    )
+    done = CliRunner().invoke(train_app, [*args, "--out", str(tmp_path / "c.h5"), "--compile"])
+    assert done.exit_code == 0, done.output
+    difference = Shard(tmp_path / "c.h5").masses().astype(int) - eager.masses().astype(int)
+    assert np.abs(difference).max() <= 1 and (difference == 0).mean() > 0.99
+
+    windowed = CliRunner().invoke(train_app, [*args[:-3], "--out", str(tmp_path / "w.h5"), "--compile"])
+    assert windowed.exit_code == 2 and "--compile applies to the step that --online runs" in windowed.output
+    monkeypatch.setenv("CXX", "no-such-compiler")
+    missing = cli(*base, "--out", str(tmp_path / "x.mcap"), "--compile")
+    assert missing.exit_code == 2 and "Traceback" not in missing.output
+    assert "--compile: model prednet: compiling for the CPU needs a C++ compiler" in missing.output
+    assert "CXX=no-such-compiler" in missing.output and not (tmp_path / "x.mcap").exists()
+
+
+def test_bf16_streams_what_bf16_online_prediction_stores(drive, tmp_path):
+    """``--bf16`` on both commands: the same bfloat16 predictions frame for frame, near the float32 ones."""
+    from test_export import grid_array, read_mcap
+
+    topics = [f"/prediction/prednet/h{j:02d}" for j in range(1, HORIZON + 1)]
+    base = [str(drive["log"]), "--checkpoint", str(drive["run"]), "--rate", "0", "--horizon", str(HORIZON)]
+    done = cli(*base, "--out", str(tmp_path / "b.mcap"), "-q", "--bf16")
+    assert done.exit_code == 0, done.output
+    _, messages = read_mcap(tmp_path / "b.mcap", topics)
+    streamed = np.stack([[grid_array(g, "m_o") for _, g in messages[t]] for t in topics], axis=1)
+    args = ["predict", "--checkpoint", str(drive["run"]), "--input", drive["shard"], "--online", "--bf16"]
+    done = CliRunner().invoke(train_app, [*args, "--horizon", str(HORIZON), "--out", str(tmp_path / "b.h5")])
+    assert done.exit_code == 0, done.output
+    stored = Shard(tmp_path / "b.h5").masses().reshape(FRAMES, HORIZON, 2, 64, 64)
+    np.testing.assert_array_equal(np.rint(np.clip(streamed, 0, 1) * 255), stored[:, :, 0])
+    exact = predict_shard(drive["run"], drive["shard"], tmp_path / "f.h5", horizon=HORIZON, online=True)
+    difference = np.abs(Shard(exact).masses().astype(int) - Shard(tmp_path / "b.h5").masses().astype(int))
+    assert 0 < difference.mean() < 3  # of 255: bfloat16 keeps 8 bits of mantissa
+    windowed = CliRunner().invoke(train_app, [*args[:-2], "--bf16", "--out", str(tmp_path / "w.h5")])
+    assert windowed.exit_code == 2 and "--bf16 applies to the step that --online runs" in windowed.output
 
 
 def free_port() -> int:
