@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import os
 import shutil
-from typing import Any
 
 import torch
 from torch import Tensor
@@ -32,7 +31,7 @@ GRAPHS_PER_CODE = 64
 """Compiled graphs Dynamo may keep per function, over every model of a process (its default, 8, would run
 a fifth model of one class eager without a word: its graphs are guarded on that model's frozen weights)."""
 WARM_FRAMES = 2
-"""Frames ``warm_up`` carries the model over: the first (eager), then a teacher-forced and fed-back steps."""
+"""Frames ``warm_up`` carries the model over: the first (eager), then teacher-forced and fed-back steps."""
 
 
 class CompileFailed(RuntimeError):
@@ -63,7 +62,6 @@ class CompiledStepper:
             raise TypeError(f"{type(model).__name__} has no step API (begin/step) to compile")
         self.model = model
         self._step = torch.compile(model.step, dynamic=False)
-
         self._fresh: State = None
 
     def begin(self, like: Tensor) -> State:
@@ -104,5 +102,5 @@ class CompiledStepper:
 
 def _first_line(exc: BaseException) -> str:
     """The first non-empty line of an exception's message, with its type when the message is empty."""
-    text: Any = str(exc).strip()
+    text = str(exc).strip()
     return text.splitlines()[0] if text else type(exc).__name__
