@@ -106,6 +106,7 @@ class StreamReport:
     skipped: list[str] = field(default_factory=list)
     timings: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in TIMINGS})
     seconds: float = 0.0
+    period_ms: float = DEFAULT_PERIOD_NS / 1e6  # the sensor's: the median of the last sweep-to-sweep periods
     out: Path | None = None
     url: str | None = None
 
@@ -114,6 +115,20 @@ class StreamReport:
         "dropped": N}`` (what ``--json`` prints)."""
         out: dict[str, Any] = {k: percentiles(v) for k, v in self.timings.items()}
         return out | {"sweeps": self.sweeps, "dropped": self.dropped}
+
+
+def keep_up_hint(report: StreamReport, options: StreamOptions) -> str | None:
+    """What to try when the chain's end-to-end p99 is longer than the sensor's period (None: it keeps up)."""
+    p99 = percentiles(report.timings["end_to_end_ms"])["p99"]
+    if p99 is None or p99 <= report.period_ms:
+        return None
+    flags = (("--compile", options.compile), ("--bf16", options.bf16))
+    untried = " ".join(flag for flag, given in flags if not given)
+    advice = f"; try {untried} (see the README)" if untried else ""
+    return (
+        f"end-to-end p99 {p99:.0f} ms is longer than the sensor's {report.period_ms:.0f} ms period: "
+        f"live, sweeps would be dropped{advice}"
+    )
 
 
 def percentiles(values: list[float]) -> dict[str, float | None]:
@@ -312,6 +327,7 @@ def _run(
                 periods.append(t - last_t)
             last_t = t
             period = int(np.median(periods)) if periods else DEFAULT_PERIOD_NS
+            report.period_ms = period / 1e6
             writer.grid_frame("", ("world", "grid"), t, step.grid_pose, dequantize_masses(masses), res)
             for j, grid in enumerate(ahead):
                 writer.prediction(topics[j], t + (j + 1) * period, "grid", predicted_res, grid)

@@ -74,7 +74,7 @@ def stream(
             raise GridgenError(TORCH_HINT) from None
         from tqdm.auto import tqdm
 
-        from pipelines.stream import StreamOptions
+        from pipelines.stream import StreamOptions, keep_up_hint
         from pipelines.stream import stream as run_stream
 
         options = StreamOptions(
@@ -114,6 +114,9 @@ def stream(
     )
     for name in ("grid_ms", "predict_ms", "end_to_end_ms"):
         typer.echo(f"  {name:<14} p50 {summary[name]['p50']:>9.2f}   p99 {summary[name]['p99']:>9.2f}")
+    hint = keep_up_hint(report, options)
+    if hint is not None:
+        typer.echo(f"note: {hint}", err=True)
     if report.out is not None:
         typer.echo(f"wrote {report.out}")
 

@@ -164,6 +164,26 @@ def test_the_command_prints_json_and_a_summary(drive, tmp_path):
     assert quiet.exit_code == 0 and quiet.stdout == "" and (tmp_path / "c.mcap").stat().st_size > 1000
 
 
+def test_a_chain_slower_than_the_sensor_says_so_and_what_to_try(drive, tmp_path):
+    """The hint compares the end-to-end p99 with the log's sweep period (0.1 s here) and names the options
+    not given; a chain that keeps up prints none."""
+    from pipelines.stream import StreamReport, keep_up_hint
+
+    report, _ = run_stream(drive, tmp_path)
+    assert report.period_ms == 100.0 and keep_up_hint(report, StreamOptions(out=tmp_path / "s.mcap")) is None
+    slow = StreamReport(model="prednet", period_ms=100.0)
+    slow.timings["end_to_end_ms"] = [90.0] * 95 + [150.0] * 5
+    eager = keep_up_hint(slow, StreamOptions(out=tmp_path / "s.mcap"))
+    assert eager == (
+        "end-to-end p99 150 ms is longer than the sensor's 100 ms period: live, sweeps would be dropped; "
+        "try --compile --bf16 (see the README)"
+    )
+    compiled = keep_up_hint(slow, StreamOptions(out=tmp_path / "s.mcap", compile=True))
+    assert compiled.endswith("dropped; try --bf16 (see the README)")
+    both = keep_up_hint(slow, StreamOptions(out=tmp_path / "s.mcap", compile=True, bf16=True))
+    assert both.endswith("sweeps would be dropped")
+
+
 def test_the_grid_configuration_options_are_converts(drive, tmp_path):
     """--config, --set and --preset give the grids `gridgen convert` makes with the same options."""
     from test_export import grid_array, read_mcap
