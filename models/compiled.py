@@ -6,12 +6,12 @@ made by ``warm_up``). A step from the state ``begin`` returned runs eager: that 
 yet and is laid out unlike every later one (PredNet holds no earlier prediction, TAA's window is not yet
 filled), so a graph for it would serve one step per log. Freezing folds the weights into the graph
 as constants, so the CPU convolutions run on pre-packed oneDNN weights and the elementwise work between
-them is fused: on a 2-core CPU a 15-step rollout takes 0.55–0.85 × the eager time, and wrapped around a
-``models.stepping.AutocastStepper`` (bfloat16 convolutions, ``--compile --bf16``) 0.4–0.7 ×, which is what
-brings every cpu-preset model under the 100 ms of a 10 Hz sensor (``benchmarks/bench_stream.py``). The
-price is the compile itself (15–30 s per model on a 2-core CPU) and three conditions: the steps run under
-``torch.inference_mode`` (no training), the weights stay those of the compile, and so does the number of
-CPU threads. Float32 results equal the eager step's to float rounding (about 1e-5).
+them is fused: on a 2-core CPU a stream's end-to-end p99 is 0.54–0.83 × the eager one, and wrapped
+around a ``models.stepping.AutocastStepper`` (bfloat16 convolutions, ``--compile --bf16``) 0.46–0.78 ×,
+which brings the cpu-preset models to or under the 100 ms of a 10 Hz sensor (``benchmarks/RESULTS.md``).
+The price is the compile itself (15–30 s per model on a 2-core CPU) and three conditions: the steps run
+under ``torch.inference_mode`` (no training), the weights stay those of the compile, and so does the
+number of CPU threads. Float32 results equal the eager step's to float rounding (about 1e-5).
 
 Compiling for the CPU needs a C++ compiler on PATH (``CXX``, or g++/c++/clang++); ``compiler_problem``
 says what is missing, and ``CompileFailed`` carries a compile that failed anyway, in one line.

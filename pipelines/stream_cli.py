@@ -49,15 +49,15 @@ def stream(
         typer.Option(
             "--compile",
             help="Compile the model's step (TorchInductor, frozen weights) before the first sweep: faster "
-            "sweeps after a warm-up of tens of seconds; needs a C++ compiler on the CPU.",
+            "sweeps after a warm-up of 15-30 s on a 2-core CPU; needs a C++ compiler on the CPU.",
         ),
     ] = False,
     bf16: Annotated[
         bool,
         typer.Option(
             "--bf16",
-            help="Run the model's convolutions in bfloat16 (autocast): with --compile about 1.7× faster on "
-            "CPUs with AMX/AVX512-BF16; predictions as good, not identical to float32's.",
+            help="Run the model's convolutions in bfloat16 (autocast): with --compile up to 1.5× faster "
+            "again on CPUs with AMX/AVX512-BF16; predictions as good, not identical to float32's.",
         ),
     ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the latency summary as JSON.")] = False,
