@@ -61,8 +61,15 @@ class CompiledStepper:
         if not isinstance(model, Stepper):
             raise TypeError(f"{type(model).__name__} has no step API (begin/step) to compile")
         self.model = model
+        import torch._dynamo.config as dynamo  # here, not at import: a second of startup for every command
+        import torch._inductor.config as inductor
+
         self._step = torch.compile(model.step, dynamic=False)
         self._fresh: State = None
+        self._settings = (  # made once: a step only enters them
+            inductor.patch(freezing=True),
+            dynamo.patch(recompile_limit=GRAPHS_PER_CODE, fail_on_recompile_limit_hit=True),
+        )
 
     def begin(self, like: Tensor) -> State:
         """The model's own ``begin`` (it runs once per log)."""
@@ -73,11 +80,8 @@ class CompiledStepper:
         """``model.step``: compiled, or eager from the state ``begin`` returned (see the module notes)."""
         if state is self._fresh:
             return self.model.step(frame, state)
-        import torch._dynamo.config as dynamo
-        import torch._inductor.config as inductor
-
-        limits = dynamo.patch(recompile_limit=GRAPHS_PER_CODE, fail_on_recompile_limit_hit=True)
-        with inductor.patch(freezing=True), limits:
+        freezing, limits = self._settings
+        with freezing, limits:
             return self._step(frame, state)
 
     def warm_up(self, like: Tensor, horizon: int) -> None:

@@ -14,7 +14,7 @@ The protocol (``Stepper``)
   one usable, so a rollout can branch from any state. ``map_state`` applies a function to every tensor in
   a state (``clone_state``, ``detach_state``, moving it to another device).
 * Every state is bounded: what a step keeps does not grow with the number of steps taken (TAA keeps the
-  keys and values of the last ``max(lags) + 1`` hidden states), so a model can run over a log of any length.
+  keys and values of the last ``max(lags)`` hidden states), so a model can run over a log of any length.
 
 ``AutocastStepper`` runs a stepper's steps under ``torch.autocast`` (bfloat16 matmuls and convolutions), and
 ``models.compiled.CompiledStepper`` compiles them; both offer the same API, so the loops take either.
