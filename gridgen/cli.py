@@ -21,6 +21,7 @@ from gridgen import __version__
 from gridgen.config import GridConfig
 from gridgen.errors import GridgenError, UsageError, one_line_errors, type_and_line
 from gridgen.presets import load_config
+from gridgen.synth_formats import WRITERS as SYNTH_WRITERS
 
 EXIT_CODES_HELP = (
     "Exit status: 0 done; 2 a refused option, flag or configuration value; 1 data that cannot be used "
@@ -90,7 +91,7 @@ def _choices(name: str, *values: str) -> type[Enum]:
     return Enum(name, {value.replace("-", "_"): value for value in values}, type=str)  # type: ignore[return-value]
 
 
-SynthFormat = _choices("SynthFormat", "kitti", "mcap", "rosbag1")
+SynthFormat = _choices("SynthFormat", *SYNTH_WRITERS)
 World = _choices("World", "varied", "classic")  # gridgen.synth.variation.WORLDS
 OnError = _choices("OnError", "skip", "stop")  # the choices of ConvertOptions.on_error
 Executor = _choices("Executor", "process", "ray")
@@ -213,16 +214,11 @@ def synth(
     """Simulate drives through a procedural town and write them as real-format logs."""
     from tqdm.auto import tqdm
 
-    from gridgen import synth as synth_mod
+    from gridgen.synth_formats import writer as synth_writer
 
-    writers = {
-        SynthFormat.kitti: synth_mod.synthesize_kitti,
-        SynthFormat.mcap: synth_mod.synthesize_mcap,
-        SynthFormat.rosbag1: synth_mod.synthesize_rosbag1,
-    }
     bar = tqdm(total=drives * frames, unit="sweep", desc="synth", disable=quiet, leave=False)
     with one_line_errors(), bar:
-        paths = writers[fmt](
+        paths = synth_writer(fmt.value)(
             out, drives=drives, frames=frames, seed=seed, progress=bar.update, world=world.value
         )
     for path in paths:
