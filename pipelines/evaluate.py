@@ -170,19 +170,19 @@ def score_windows(
 
 
 def summarize_scores(
-    values: dict[str, Any], train_horizon: int, period_s: float
+    values: dict[str, Any], train_horizon: int, period_s: float, overlap: metrics.Overlap | None = None
 ) -> tuple[dict[str, Any], dict[str, Any], dict[str, list[float]]]:
     """(per-horizon summaries of each metric in report.py's layout, its mean/ci95/n over the training
     horizon, and each per-window metric's values over the training horizon and at the last horizon, in
     window order: what ``compare`` pairs two predictors scored on the same windows with) from
-    ``Scores.arrays()``."""
+    ``Scores.arrays()``. ``overlap``: the windows share frames, and the intervals allow for it."""
     first = next(iter(values.values()))
     horizon = first.shape[1] if isinstance(first, np.ndarray) else len(first)
     horizon_s = metrics.horizons_s(horizon, period_s)
     k = min(train_horizon, horizon)
 
     def stat(samples: Any) -> dict[str, float]:
-        mean, half, n = metrics.mean_ci95(samples)
+        mean, half, n = metrics.mean_ci95(samples, overlap)
         return {"mean": mean, "ci95": half, "n": n}
 
     per_horizon: dict[str, Any] = {}
@@ -192,25 +192,29 @@ def summarize_scores(
         if metric.key not in values:
             continue
         got = values[metric.key]
-        per_horizon[metric.key] = metrics.summarize(got if metric.per_window else list(got), horizon_s)
+        per_horizon[metric.key] = metrics.summarize(
+            got if metric.per_window else list(got), horizon_s, overlap=overlap
+        )
         if metric.per_window:
             windows[f"{metric.key}_train"] = got[:, :k].mean(axis=1)
             windows[f"{metric.key}_last"] = got[:, -1]
             training[metric.key] = stat(windows[f"{metric.key}_train"])
-        else:
-            training[metric.key] = stat(np.concatenate(list(got[:k])) if k else np.zeros(0))
+        else:  # pooled box ratios are not per window: no overlap to allow for
+            mean, half, n = metrics.mean_ci95(np.concatenate(list(got[:k])) if k else np.zeros(0))
+            training[metric.key] = {"mean": mean, "ci95": half, "n": n}
     return per_horizon, training, {key: v.tolist() for key, v in windows.items()}
 
 
 def paired_differences(
-    model: dict[str, list[float]], reference: dict[str, list[float]]
+    model: dict[str, list[float]], reference: dict[str, list[float]], overlap: metrics.Overlap | None = None
 ) -> dict[str, tuple[float, float]]:
     """(mean, 95 % CI half-width) of ``model`` minus ``reference`` window by window for each per-window
     value both hold: the direct test of "better on these windows", which the overlap of two separate
-    intervals understates."""
+    intervals understates. ``overlap``: windows that share frames, allowed for in the interval."""
     out = {}
     for key in model.keys() & reference.keys():
-        mean, half, _ = metrics.mean_ci95(np.asarray(model[key]) - np.asarray(reference[key]))
+        diff = np.asarray(model[key]) - np.asarray(reference[key])
+        mean, half, _ = metrics.mean_ci95(diff, overlap)
         out[key] = (mean, half)
     return out
 
@@ -329,10 +333,12 @@ def evaluate(
     cell_m = float(dataset.grid["resolution_m"])
     period = frame_period_s(dataset)
     scores, example = score_windows(predictors, loader, n_context, cell_m, dev, similarity)
+    window_logs = [dataset.window_at(i)[0] for i in indices]
+    overlap = metrics.Overlap.of_windows(window_logs, window, stride or window)
     per_model, summaries = {}, {}
     for p in predictors:
         per_model[p.name], training, windows = summarize_scores(
-            scores[p.name].arrays(), config.window - n_context, period
+            scores[p.name].arrays(), config.window - n_context, period, overlap
         )
         summaries[p.name] = {
             "n_params": p.n_params,
@@ -347,9 +353,12 @@ def evaluate(
         "checkpoint": main.checkpoint,
         "data": str(data),
         "split": split,
-        "logs": sorted({dataset.window_at(i)[0] for i in indices}),
+        "logs": sorted(set(window_logs)),
         "n_windows": len(indices),
         "stride": stride or window,
+        "window_logs": window_logs,
+        "overlap_lag": overlap.lag,
+        "separate_windows": overlap.blocks(),
         "n_context": n_context,
         "crop": config.crop,
         "pool": config.pool,
@@ -444,9 +453,17 @@ def report_rows(folder: Path, metrics_: dict[str, Any], meta: dict[str, Any]) ->
                 **{f"{k}_train": _mean_ci(th.get(k)) for k in keys},
                 **{f"{k}_last": _last_horizon(per_horizon.get(k)) for k in keys},
                 "per_window": summary.get("per_window"),
+                "overlap": report_overlap(meta),
             }
         )
     return rows
+
+
+def report_overlap(meta: dict[str, Any]) -> metrics.Overlap | None:
+    """How a report's windows overlap (None for windows apart, or a report from before it was recorded)."""
+    if not meta.get("overlap_lag") or not meta.get("window_logs"):
+        return None
+    return metrics.Overlap(int(meta["overlap_lag"]), tuple(meta["window_logs"]))
 
 
 def scored_grid_size(meta: dict[str, Any]) -> int | None:
@@ -539,6 +556,7 @@ def compare(paths: Sequence[str | Path], out: str | Path | None = None, against:
             "them: shards converted again or with other settings); its models pair with its own "
             "baselines.\n\n"
         )
+    note += overlap_note(rows)
     markdown, table_csv = report.results_table(rows)
     markdown = note + markdown
     markdown += "\n" + "\n".join(standings(rows, against)) + "\n"
@@ -555,6 +573,19 @@ def compare(paths: Sequence[str | Path], out: str | Path | None = None, against:
             curves, out.with_name(out.name + "_horizon.png"), train_horizon_s=train_s, dashed=dashed
         )
     return markdown
+
+
+def overlap_note(rows: Sequence[dict[str, Any]]) -> str:
+    """A line for each set of windows that share frames: how many count as separate, and that every interval
+    (of a model, and paired) allows for the overlap."""
+    lines = []
+    for windows, overlap in dict.fromkeys((r["windows"], r["overlap"]) for r in rows if r.get("overlap")):
+        lines.append(
+            f"**Overlapping windows**: {windows[1]} windows, one every {windows[2]} frames, share frames "
+            f"with up to {overlap.lag} neighbours, so only {overlap.blocks()} count as separate; the "
+            "intervals allow for it (Newey–West variance, Student t with that many windows less one).\n\n"
+        )
+    return "".join(lines)
 
 
 def _scored_other_data(rows: list[dict[str, Any]], scores: dict[tuple, Any], tag: str | None) -> bool:
@@ -623,7 +654,7 @@ def paired_lines(rows: Sequence[dict[str, Any]], against: str = "persistence") -
         ref = reference.get(row["windows"])
         if row["baseline"] or row["model"] == against or ref is None or not row.get("per_window"):
             continue
-        paired = paired_differences(row["per_window"], ref["per_window"])
+        paired = paired_differences(row["per_window"], ref["per_window"], row.get("overlap"))
         parts = []
         for metric in scoring.metrics():
             for when in ("train", "last"):

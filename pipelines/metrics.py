@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from functools import lru_cache
 from statistics import NormalDist
 from typing import Any
@@ -419,21 +420,69 @@ def _t_central(t: float, dof: int) -> float:
     return 2.0 / math.pi * (theta + s * math.cos(theta) * total)
 
 
-def mean_ci95(values: Any) -> tuple[float, float, int]:
+def mean_ci95(values: Any, overlap: Overlap | None = None) -> tuple[float, float, int]:
     """(mean, half-width of the two-sided 95 % Student-t interval, n) of the finite values given.
 
-    NaNs are ignored; the half-width is NaN for fewer than two values and the mean NaN for none.
+    NaNs are ignored; the half-width is NaN for fewer than two values and the mean NaN for none. With
+    ``overlap`` (values of windows that share frames, in window order) the interval allows for their
+    dependence: :func:`dependent_half_width`.
     """
     v = np.asarray(values, dtype=np.float64).ravel()
-    v = v[np.isfinite(v)]
-    n = int(v.size)
+    finite = np.isfinite(v)
+    n = int(finite.sum())
     if n == 0:
         return math.nan, math.nan, 0
-    mean = float(v.mean())
+    mean = float(v[finite].mean())
     if n == 1:
         return mean, math.nan, 1
-    half = student_t_quantile(0.975, n - 1) * float(v.std(ddof=1)) / math.sqrt(n)
+    if overlap is not None and overlap.lag > 0:
+        return mean, dependent_half_width(v, finite, mean, overlap), n
+    half = student_t_quantile(0.975, n - 1) * float(v[finite].std(ddof=1)) / math.sqrt(n)
     return mean, half, n
+
+
+@dataclass(frozen=True)
+class Overlap:
+    """Which of a report's windows share frames: ``groups[i]`` is window i's log, and windows of one log
+    up to ``lag`` places apart overlap (a window of W frames every S frames: lag = ceil(W / S) − 1)."""
+
+    lag: int
+    groups: tuple[str, ...]
+
+    @classmethod
+    def of_windows(cls, logs: Sequence[str], window: int, stride: int) -> Overlap:
+        """The overlap of windows of ``window`` frames starting every ``stride`` frames of each log."""
+        return cls(max(0, math.ceil(window / stride) - 1), tuple(logs))
+
+    def blocks(self) -> int:
+        """How many windows are far enough apart to count as separate (one in every lag + 1 of each log)."""
+        sizes = {g: self.groups.count(g) for g in dict.fromkeys(self.groups)}
+        return sum(math.ceil(size / (self.lag + 1)) for size in sizes.values())
+
+
+def dependent_half_width(v: np.ndarray, finite: np.ndarray, mean: float, overlap: Overlap) -> float:
+    """95 % half-width of the mean of overlapping windows' values.
+
+    The variance adds the covariances of neighbours of one log up to ``overlap.lag`` apart, with weight
+    one (a truncated kernel: windows that share no frame are taken as independent, those that do are
+    not down-weighted as Newey–West's Bartlett weights would), divided by n − 2·lag − 1 rather than n − 1
+    (the mean taken out of 2·lag + 1 summed covariances biases them low by as many windows' worth), and is
+    never less than the independent variance. The Student t has one degree of freedom fewer than the windows that count as separate, so n
+    overlapping windows never pass for n.
+    """
+    if len(overlap.groups) != v.size:
+        raise ValueError(f"{len(overlap.groups)} window logs for {v.size} values")
+    d = np.where(finite, v - mean, 0.0)
+    groups = np.asarray(overlap.groups)
+    n = int(finite.sum())
+    independent = float(d @ d)
+    total = independent
+    for lag in range(1, min(overlap.lag, v.size - 1) + 1):
+        same = groups[lag:] == groups[:-lag]
+        total += 2.0 * float((d[lag:] * d[:-lag])[same].sum())
+    variance = max(total / max(n - 2 * overlap.lag - 1, 1), independent / (n - 1)) / n
+    dof = max(overlap.blocks() - 1, 1)
+    return student_t_quantile(0.975, dof) * math.sqrt(variance)
 
 
 def horizons_s(n_frames: int, period_s: float = FRAME_PERIOD_S) -> list[float]:
@@ -442,12 +491,16 @@ def horizons_s(n_frames: int, period_s: float = FRAME_PERIOD_S) -> list[float]:
 
 
 def summarize(
-    per_horizon: Any, horizon_s: Sequence[float] | None = None, period_s: float = FRAME_PERIOD_S
+    per_horizon: Any,
+    horizon_s: Sequence[float] | None = None,
+    period_s: float = FRAME_PERIOD_S,
+    overlap: Overlap | None = None,
 ) -> dict[str, Any]:
     """Mean, 95 % CI and n per horizon and over all horizons, as a plain dict (for report.write_metrics).
 
     per_horizon is an (n_samples, n_horizons) array (NaN = missing) or a list/tuple holding, per horizon,
     a 1-D array of values (e.g. MOBBM box ratios); 'overall' pools every value of every horizon.
+    ``overlap``: an array's rows are windows that share frames (:func:`mean_ci95`).
     """
     if not isinstance(per_horizon, list | tuple):
         table = np.asarray(per_horizon, dtype=np.float64)
@@ -460,7 +513,8 @@ def summarize(
         horizon_s = horizons_s(len(columns), period_s)
     if len(horizon_s) != len(columns):
         raise ValueError(f"{len(horizon_s)} horizons for {len(columns)} columns")
-    stats = [mean_ci95(c) for c in columns]
+    by_window = overlap if not isinstance(per_horizon, list | tuple) else None
+    stats = [mean_ci95(c, by_window) for c in columns]
     everything = np.concatenate(columns) if columns else np.zeros(0)
     overall = mean_ci95(everything)
     return {

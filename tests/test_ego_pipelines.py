@@ -22,6 +22,7 @@ from pipelines.checkpoint import PRETRAINED, PRETRAINED_DIR, load_trained, resol
 from pipelines.cli import app
 from pipelines.data import coarsen
 from pipelines.evaluate import compare
+from pipelines.metrics import mean_ci95
 from pipelines.predict import OnlinePredictor, rollout
 
 runner = CliRunner()
@@ -128,6 +129,14 @@ def test_evaluate_strides_and_native_resolution(driving, tmp_path):
         invoke("evaluate", "--checkpoint", pooled, "--data", driving, "--out", out, "--horizon", 10, *extra)
         meta = json.loads((out / "metrics.json").read_text())["meta"]
         assert meta["n_windows"] == expected and meta["grid_size"] == SIZE // 2
+    # windows of 15 frames every 5 share frames with 2 neighbours: 2 of the 4 count as separate, and the
+    # intervals say so (wider than the plain t interval of the same values)
+    assert (meta["overlap_lag"], meta["separate_windows"], len(meta["window_logs"])) == (2, 2, 4)
+    table = invoke("compare", out).stdout
+    assert "**Overlapping windows**: 4 windows, one every 5 frames" in table and "only 2 count" in table
+    mse = meta["models"]["persistence"]["per_window"]["mse_train"]
+    assert meta["models"]["persistence"]["training_horizon"]["mse"]["ci95"] > mean_ci95(mse)[1]
+    assert "Overlapping" not in invoke("compare", tmp_path / "sNone").stdout
     native = tmp_path / "native"
     invoke("evaluate", "--checkpoint", pooled, "--data", driving, "--out", native, "--horizon", 10,
            "--resolution", "native")  # fmt: skip

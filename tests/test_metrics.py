@@ -475,6 +475,44 @@ def test_mean_ci95_by_hand() -> None:
     assert M.mean_ci95([])[2] == 0
 
 
+def test_overlapping_windows_interval_by_hand() -> None:
+    # one log, lag 1: deviations (-1.5, -0.5, 0.5, 1.5), sum of squares 5, lag-1 products 1.25 counted
+    # twice: variance of the mean (5 + 2.5) / 4 / (4 - 2 - 1); 4 windows in blocks of 2 are 2 separate ones, so
+    # t(0.975, 1) = 12.7062047
+    overlap = M.Overlap(1, ("a",) * 4)
+    mean, half, n = M.mean_ci95([1, 2, 3, 4], overlap)
+    assert (mean, n, overlap.blocks()) == (2.5, 4, 2)
+    assert half == pytest.approx(12.7062047 * math.sqrt(7.5 / 4), rel=1e-7)
+    # neighbours of different logs do not overlap: (1, 2 | 3, 4) has only the products within each log
+    two = M.Overlap(1, ("a", "a", "b", "b"))
+    assert M.mean_ci95([1, 2, 3, 4], two)[1] == pytest.approx(12.7062047 * math.sqrt(8 / 4), rel=1e-7)
+    # negatively correlated neighbours never make the interval narrower than the independent one's
+    alternating = M.mean_ci95([1, 3, 1, 3], overlap)[1]
+    assert alternating == pytest.approx(12.7062047 * np.std([1, 3, 1, 3], ddof=1) / 2, rel=1e-7)
+    assert M.mean_ci95([1, 2, 3, 4], M.Overlap(0, ("a",) * 4)) == M.mean_ci95([1, 2, 3, 4])
+    assert (M.Overlap.of_windows(["a"] * 5, 20, 5).lag, M.Overlap.of_windows(["a"], 20, 20).lag) == (3, 0)
+    with pytest.raises(ValueError, match="3 window logs for 4 values"):
+        M.mean_ci95([1, 2, 3, 4], M.Overlap(1, ("a",) * 3))
+
+
+def test_overlapping_windows_interval_covers() -> None:
+    """Windows of 20 frames every 5 of iid frames: the plain t interval treats 37 windows as independent and
+    misses the true mean far more often than 5 %, the overlap-aware one does not."""
+    rng = np.random.default_rng(0)
+    starts = range(0, 181, 5)
+    overlap = M.Overlap.of_windows(["log"] * len(starts), 20, 5)
+    plain = aware = 0
+    trials = 400
+    for _ in range(trials):
+        frames = rng.normal(size=200)
+        values = [frames[s : s + 20].mean() for s in starts]
+        mean, half, _ = M.mean_ci95(values)
+        plain += abs(mean) <= half
+        mean, half, _ = M.mean_ci95(values, overlap)
+        aware += abs(mean) <= half
+    assert plain / trials < 0.85 and aware / trials >= 0.93
+
+
 def test_summarize_table_and_ragged() -> None:
     table = np.array([[1.0, 2.0], [3.0, np.nan], [5.0, 4.0]])
     s = M.summarize(table)
