@@ -9,9 +9,10 @@ from pathlib import Path
 BIN = Path(sys.executable).parent
 REAL_SEQUENCE = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_raw_2011_09_26_sequence"
 """The real KITTI raw drive the benchmarks score on (40 sweeps, no oxts): never trained on."""
-REAL_WINDOWS = ("--split", "all", "--horizon", "15", "--stride", "5")
-"""How it is scored: 5 + 15 frames (the training horizon), a window every 5 frames (no two share a context
-frame), so 5 windows from its 40 sweeps."""
+REAL_WINDOWS = ("--split", "all", "--horizon", "15", "--stride", "1")
+"""How it is scored: 5 + 15 frames (the training horizon), every window of its 40 sweeps (21); they share
+frames, so only 2 count as separate, and the reports' intervals allow for that
+(``pipelines.metrics.Overlap``)."""
 
 
 def command(*args: str) -> str:
@@ -52,6 +53,12 @@ def evaluate_real(source: list[str], shards: Path, out: Path, resolution: str = 
         command("train-models", "evaluate", *source, "--data", str(shards), "--out", str(out), *REAL_WINDOWS,
                 "--resolution", resolution)  # fmt: skip
     return out
+
+
+def after_table(text: str) -> str:
+    """What ``compare`` prints after its table (standings and paired lines), without the notes before it."""
+    paragraphs = text.strip().split("\n\n")
+    return "\n\n".join(p for p in paragraphs if not p.startswith(("|", "**"))) + "\n"
 
 
 def compare(reports: list[str], out: Path, against: str = "persistence") -> str:

@@ -32,7 +32,7 @@ import time
 from pathlib import Path
 
 from _machine import describe
-from _project import compare, evaluate_real, real_shards
+from _project import after_table, compare, evaluate_real, real_shards
 
 LEARNED = ("prednet", "prednet_taa", "prednet_saa", "predrnnpp", "cdna", "convlstm")
 BIN = Path(sys.executable).parent
@@ -108,7 +108,7 @@ def score_real(work: Path, real: Path, names: list[str], settings: list[str]) ->
         if plan and names:
             against = compare(reports, work / f"report_real{suffix}_vs_ego", against="ego_persistence")
             print("against ego_persistence (the same planned motion):")
-            print(against[against.index("\n\n") + 2 :])
+            print(after_table(against))
     return time.perf_counter() - start
 
 
@@ -193,7 +193,7 @@ def main() -> None:
     if "prednet" in names and len(names) > 1:  # the paper's claim: attention against plain PredNet
         against = compare(reports, work / "report_vs_prednet", against="prednet")
         print("against plain PredNet on the same windows:")
-        print(against[against.index("\n\n") + 2 :])
+        print(after_table(against))
     real = real_shards(work)
     if real is not None:
         times["evaluate on the real sequence"] = score_real(work, real, names, settings=args.settings)

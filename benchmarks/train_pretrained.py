@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 
 from _machine import describe
-from _project import BIN, command, compare, evaluate_real, real_shards
+from _project import BIN, after_table, command, compare, evaluate_real, real_shards
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGED = REPO / "pipelines" / "pretrained"
@@ -149,8 +149,9 @@ def card(name: str, tables: dict[str, str], minutes: float | None) -> str:
         "- Trained at 64 × 64 cells of 2/3 m: predictions are that coarse (`--resolution native` scores them "
         "upsampled). Grids of another size or cell need a model trained on them (`fit --init` refuses a "
         "mismatch).",
-        "- The real-sequence scores come from one 4-second drive at walking pace (5 windows): they show the "
-        "model does not fall apart on real LiDAR, not how it does on real driving in general.",
+        "- The real-sequence scores come from one 4-second drive at walking pace (21 overlapping windows, 2 "
+        "separate ones; the intervals allow for the overlap): they show the model does not fall apart on "
+        "real LiDAR, not how it does on real driving in general.",
         "- Moving objects fade within about 1.5 s in its predictions (MOBBM at 2.5 s), as in every model "
         "here.",
         "",
@@ -189,8 +190,8 @@ def main() -> None:
         titles = {
             "synthetic": f"Synthetic test drives (world seed {TEST_SEED}, never trained on; 60 windows of "
             "5 + 25)",
-            "real": "Real KITTI raw sequence (2011_09_26, 40 sweeps, `--poses icp`; 5 windows of 5 + 15), "
-            "model grid",
+            "real": "Real KITTI raw sequence (2011_09_26, 40 sweeps, `--poses icp`; all 21 windows of "
+            "5 + 15, 2 of them separate), model grid",
             "real native": "The same, at native 128 × 128 (predictions upsampled)",
         }
         for key, folder in reports.items():
@@ -201,7 +202,7 @@ def main() -> None:
                 paired = compare(
                     [str(folder)], work / f"table_{name}_{key}_ego".replace(" ", "_"), against=against
                 )
-                table += "\n" + paired[paired.index("\n\n") + 2 :]
+                table += "\n" + after_table(paired)
             tables[name][titles[key]] = table
             print(f"\n{name}, {key}:\n{table}")
     cards = work / "cards"

@@ -581,9 +581,11 @@ def overlap_note(rows: Sequence[dict[str, Any]]) -> str:
     lines = []
     for windows, overlap in dict.fromkeys((r["windows"], r["overlap"]) for r in rows if r.get("overlap")):
         lines.append(
-            f"**Overlapping windows**: {windows[1]} windows, one every {windows[2]} frames, share frames "
+            f"**Overlapping windows**: {windows[1]} windows, one every "
+            f"{'frame' if windows[2] == 1 else f'{windows[2]} frames'}, share frames "
             f"with up to {overlap.lag} neighbours, so only {overlap.blocks()} count as separate; the "
-            "intervals allow for it (Newey–West variance, Student t with that many windows less one).\n\n"
+            "intervals allow for it (the covariances of windows that share frames added to the variance, a "
+            "Student t with that many windows less one).\n\n"
         )
     return "".join(lines)
 
