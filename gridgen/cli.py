@@ -95,7 +95,8 @@ SynthFormat = _choices("SynthFormat", *SYNTH_WRITERS)
 World = _choices("World", "varied", "classic")  # gridgen.synth.variation.WORLDS
 OnError = _choices("OnError", "skip", "stop")  # the choices of ConvertOptions.on_error
 Executor = _choices("Executor", "process", "ray")
-Poses = _choices("Poses", "auto", "identity", "icp", "lidar-odometry")  # lidar-odometry: icp's old name
+# lidar-odometry: the old name of icp
+Poses = _choices("Poses", "auto", "identity", "icp", "kiss-icp", "lidar-odometry")
 Returns = _choices("Returns", "first", "both")
 
 
@@ -141,6 +142,20 @@ def _pose_mode(poses: Enum) -> str:
     return poses.value
 
 
+def refuse_unused_icp_sets(poses: str, sets: dict[str, str]) -> None:
+    """A usage error for a ``--set icp.*`` the pose mode does not use (kiss-icp uses only the range crop)."""
+    from gridgen.sources.base import KISS_ICP_SETTINGS
+
+    keys = [key for key in sets if key.startswith("icp.")]
+    if keys and poses not in ("icp", "kiss-icp"):
+        raise UsageError("--set icp.*: ICP settings are only used with --poses icp or --poses kiss-icp")
+    unused = [key for key in keys if poses == "kiss-icp" and key[len("icp.") :] not in KISS_ICP_SETTINGS]
+    if unused:
+        raise UsageError(
+            f"--set {unused[0]}: not used by --poses kiss-icp (it takes {', '.join(KISS_ICP_SETTINGS)})"
+        )
+
+
 def grid_config(config_file: Path | None, sets: list[str] | None, preset: str | None = None) -> GridConfig:
     """The grid configuration of the options; a ConfigError (a usage error) names the bad value."""
     return load_config(config_file, _parse_sets(sets), preset=preset)
@@ -150,7 +165,8 @@ PosesOpt = Annotated[
     Poses,
     typer.Option(
         help="auto: the log's poses; identity: none; icp: estimate them by ICP ([icp] of --config, "
-        "--icp); lidar-odometry: the old name of icp.",
+        "--icp); kiss-icp: by KISS-ICP odometry (the kiss-icp extra; --icp min_range_m, max_range_m); "
+        "lidar-odometry: the old name of icp.",
         rich_help_panel="Input",
     ),
 ]
@@ -275,6 +291,15 @@ def convert(
         Path | None,
         typer.Option(help="KITTI-format pose file for PCD/PLY folders.", rich_help_panel="Input"),
     ] = None,
+    every_sweep: Annotated[
+        bool,
+        typer.Option(
+            "--every-sweep",
+            help="nuScenes: read every LIDAR_TOP sweep (20 Hz) instead of every second one from each "
+            "keyframe (10 Hz, the default).",
+            rich_help_panel="Input",
+        ),
+    ] = False,
     icp: Annotated[
         list[str] | None,
         typer.Option(
@@ -335,8 +360,7 @@ def convert(
         if address and executor is not Executor.ray:
             raise UsageError("--address is only used with --executor ray")
         posing = pose_options(poses, nominal_rate)
-        if posing["poses"] != "icp" and any(key.startswith("icp.") for key in _parse_sets(sets)):
-            raise UsageError("--set icp.*: ICP settings are only used with --poses icp")
+        refuse_unused_icp_sets(str(posing["poses"]), _parse_sets(sets))
         source = SourceOptions(
             **posing,
             pointcloud_topic=topic,
@@ -346,6 +370,7 @@ def convert(
             returns=returns.value,
             pose_file=pose_file,
             icp=tuple(_key_values(icp, "--icp", "KEY=VALUE")),
+            every_sweep=every_sweep,
         )
         options = ConvertOptions(
             output=output,

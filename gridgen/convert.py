@@ -22,7 +22,8 @@ import numpy as np
 from gridgen.config import GridConfig
 from gridgen.errors import FrameError, GridgenError, ReaderError, ShardError, UsageError
 from gridgen.frame import Frame
-from gridgen.icp import posed_frames
+from gridgen.icp import mode_settings, posed_frames
+from gridgen.kiss_odometry import require_kiss_icp
 from gridgen.shards import (
     SHARD_BOX_DTYPE,
     Shard,
@@ -33,7 +34,7 @@ from gridgen.shards import (
     write_manifest,
 )
 from gridgen.sources import find_logs, source_class
-from gridgen.sources.base import LogSource, SourceOptions, refuse_unused_options
+from gridgen.sources.base import ESTIMATED_POSES, LogSource, SourceOptions, refuse_unused_options
 
 ON_ERROR = ("skip", "stop")
 EXECUTORS = ("process", "ray")
@@ -61,19 +62,23 @@ class ConvertOptions:
             raise UsageError(f"executor must be one of {EXECUTORS}, got {self.executor!r}")
         if self.workers < 1:
             raise UsageError("workers must be >= 1")
+        if self.source.poses == "kiss-icp":
+            require_kiss_icp()  # a usage error up front, not one failure per log
         if self.uses_icp:  # one set of ICP settings: the configuration's [icp], then --icp pairs over it
             config = self.config.with_icp(self.source.icp)
+            config = replace(config, icp=mode_settings(config.icp, self.source.poses))
             object.__setattr__(self, "config", config)
             object.__setattr__(self, "source", replace(self.source, icp=config.icp.changes()))
 
     @property
     def uses_icp(self) -> bool:
-        """Whether the poses are estimated by ICP (``--poses icp``)."""
-        return self.source.poses == "icp"
+        """Whether the poses are estimated (``--poses icp`` or ``--poses kiss-icp``)."""
+        return self.source.poses in ESTIMATED_POSES
 
     @property
     def pose_source(self) -> str:
-        """Where the shards' poses come from (their ``pose_source`` attribute): log, identity or icp."""
+        """Where the shards' poses come from (their ``pose_source`` attribute): log, identity, icp or
+        kiss-icp."""
         return "log" if self.source.poses == "auto" else self.source.poses
 
     def config_digest(self) -> str:

@@ -19,7 +19,7 @@ import numpy as np
 from gridgen.config import GridConfig, IcpSettings
 from gridgen.errors import FrameError, FrameErrorHandler, raise_error
 from gridgen.frame import Frame
-from gridgen.sources.base import LogSource
+from gridgen.sources.base import ESTIMATED_POSES, LogSource
 
 _KEY_OFFSET = 1 << 20  # cell indices in [-2^20, 2^20) pack into one int64
 _KEY_BASE = 1 << 21
@@ -364,8 +364,24 @@ def icp_settings(pairs: Iterable[tuple[str, object]]) -> IcpSettings:
 
 def posed_frames(log: LogSource, on_error: FrameErrorHandler = raise_error) -> Iterator[Frame]:
     """A log's checked sweeps with the poses the conversion uses: the log's own, or with ``poses="icp"``
-    an ICP estimate under the log's ``icp`` settings (checked after it)."""
-    if log.options.poses != "icp":
+    (``"kiss-icp"``) an ICP (KISS-ICP) estimate under the log's ``icp`` settings (checked after it)."""
+    if log.options.poses not in ESTIMATED_POSES:
         return log.frames(on_error)
     settings = icp_settings(log.options.icp)
-    return log.checked(estimate_poses(log.read_frames(on_error), settings, on_error), on_error)
+    if log.options.poses == "kiss-icp":
+        from gridgen.kiss_odometry import estimate_poses_kiss
+
+        estimated = estimate_poses_kiss(log.read_frames(on_error), settings, on_error)
+    else:
+        estimated = estimate_poses(log.read_frames(on_error), settings, on_error)
+    return log.checked(estimated, on_error)
+
+
+def mode_settings(settings: IcpSettings, poses: str) -> IcpSettings:
+    """The settings pose mode ``poses`` uses: all of them for ``icp``, the range crop for ``kiss-icp``
+    (the rest at their defaults), so that a shard records and digests only what shaped its poses."""
+    if poses == "kiss-icp":
+        from gridgen.kiss_odometry import kiss_settings
+
+        return kiss_settings(settings)
+    return settings

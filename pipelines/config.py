@@ -28,7 +28,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 STAGES = ("t+1", "t+5")
-SPLIT_MODES = ("auto", "kitti", "lists", "ratios")
+SPLIT_MODES = ("auto", "kitti", "lists", "ratios", "nuscenes")
 DEVICES = ("auto", "cpu", "cuda")
 PRECISIONS = ("auto", "fp32", "bf16")
 
@@ -261,14 +261,37 @@ def make_split(config: TrainConfig, log_names: list[str]) -> SplitSpec:
     """The split the configuration asks for.
 
     "auto": the explicit ``val_logs``/``test_logs`` when given, else the paper's KITTI split when its
-    drives are present, else seeded ratios.
+    drives are present, else seeded ratios. "nuscenes": the official scene splits (``nuscenes_split``).
     """
+    if config.split == "nuscenes":
+        return nuscenes_split(log_names)
     if config.split == "lists" or (config.split == "auto" and (config.val_logs or config.test_logs)):
         return SplitSpec(val_logs=tuple(config.val_logs), test_logs=tuple(config.test_logs))
     kitti_present = any(_matches(n, KITTI_VAL + KITTI_TEST) for n in log_names)
     if config.split == "kitti" or (config.split == "auto" and kitti_present):
         return SplitSpec.kitti()
     return SplitSpec(ratios=tuple(config.split_ratios), seed=config.split_seed)
+
+
+def nuscenes_split(log_names: list[str]) -> SplitSpec:
+    """The devkit's official nuScenes splits by scene name (a shard is named by its scene, ``scene-0061.h5``):
+    ``mini_train``/``mini_val`` when every log is a v1.0-mini scene, else ``train``/``val``/``test`` (the
+    test scenes are those of v1.0-test). A log that is no official scene (a synthetic ``synth-NNNN`` scene,
+    another dataset's log) is refused, naming it."""
+    from pipelines import nuscenes_splits as ns
+
+    official = set(ns.TRAIN) | set(ns.VAL) | set(ns.TEST)
+    unknown = sorted(n for n in set(log_names) if n not in official)
+    if unknown:
+        shown = ", ".join(unknown[:3]) + (", …" if len(unknown) > 3 else "")
+        raise TrainConfigError(
+            f"split=nuscenes: {len(unknown)} of {len(set(log_names))} logs are not scenes of the official "
+            f"nuScenes splits ({shown}); it takes shards named by their scene (scene-0061.h5), so use "
+            "split=ratios or split=lists for synthetic scenes and other logs"
+        )
+    if set(log_names) <= set(ns.MINI_TRAIN) | set(ns.MINI_VAL):
+        return SplitSpec(val_logs=ns.MINI_VAL)
+    return SplitSpec(val_logs=ns.VAL, test_logs=ns.TEST)
 
 
 def config_for_resume(run: str | Path, overrides: list[str] | None = None, **options: Any) -> TrainConfig:

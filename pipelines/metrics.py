@@ -467,8 +467,8 @@ def dependent_half_width(v: np.ndarray, finite: np.ndarray, mean: float, overlap
     one (a truncated kernel: windows that share no frame are taken as independent, those that do are
     not down-weighted as Newey–West's Bartlett weights would), divided by n − 2·lag − 1 rather than n − 1
     (the mean taken out of 2·lag + 1 summed covariances biases them low by as many windows' worth), and is
-    never less than the independent variance. The Student t has one degree of freedom fewer than the windows that count as separate, so n
-    overlapping windows never pass for n.
+    never less than the independent variance. The Student t has one degree of freedom fewer than the
+    windows that count as separate, so n overlapping windows never pass for n.
     """
     if len(overlap.groups) != v.size:
         raise ValueError(f"{len(overlap.groups)} window logs for {v.size} values")

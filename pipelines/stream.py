@@ -40,7 +40,7 @@ from gridgen.export import ExportSummary, FoxgloveWriter, require_foxglove
 from gridgen.grid_builder import GridBuilder
 from gridgen.shards import dequantize_masses, quantize_masses
 from gridgen.sources import find_logs
-from gridgen.sources.base import LogSource, SourceOptions
+from gridgen.sources.base import ESTIMATED_POSES, LogSource, SourceOptions
 from models.fast_path import PRECISIONS, StepPath, choose_path, native_bf16
 from pipelines.checkpoint import load_trained, resolve_device
 from pipelines.predict import OnlinePredictor, model_grid_config, run_settings
@@ -84,8 +84,14 @@ class StreamOptions:
             raise UsageError(f"--out {self.out}: the output must be an .mcap file")
         if self.out is None and not self.serve:
             raise UsageError("nothing to publish to: give --out FILE.mcap and/or --serve")
-        if self.source.poses == "icp":  # the grid configuration's [icp] settings, as convert uses them
-            object.__setattr__(self, "source", replace(self.source, icp=self.grid.icp.changes()))
+        if self.source.poses in ESTIMATED_POSES:  # the grid configuration's [icp], as convert uses it
+            from gridgen.icp import mode_settings
+            from gridgen.kiss_odometry import require_kiss_icp
+
+            if self.source.poses == "kiss-icp":
+                require_kiss_icp()
+            used = mode_settings(self.grid.icp, self.source.poses)
+            object.__setattr__(self, "source", replace(self.source, icp=used.changes()))
 
 
 @dataclass
@@ -158,9 +164,7 @@ def percentiles(values: list[float]) -> dict[str, float | None]:
 def open_log(path: str | Path, source: SourceOptions | None = None) -> LogSource:
     """The one log at ``path`` (any format ``gridgen convert`` reads, opened as it opens it with
     ``source``'s options)."""
-    path = Path(path)
-    if not path.exists():
-        raise DataError(f"{path}: no such file or directory")
+    path = Path(path)  # a path that is no file may still name a log (a nuScenes scene): find_logs says
     errors: list = []
     logs = find_logs([path], source or SourceOptions(), errors=errors)
     if errors:

@@ -477,8 +477,8 @@ def test_mean_ci95_by_hand() -> None:
 
 def test_overlapping_windows_interval_by_hand() -> None:
     # one log, lag 1: deviations (-1.5, -0.5, 0.5, 1.5), sum of squares 5, lag-1 products 1.25 counted
-    # twice: variance of the mean (5 + 2.5) / 4 / (4 - 2 - 1); 4 windows in blocks of 2 are 2 separate ones, so
-    # t(0.975, 1) = 12.7062047
+    # twice: variance of the mean (5 + 2.5) / 4 / (4 - 2 - 1); 4 windows in blocks of 2 are 2 separate
+    # ones, so t(0.975, 1) = 12.7062047
     overlap = M.Overlap(1, ("a",) * 4)
     mean, half, n = M.mean_ci95([1, 2, 3, 4], overlap)
     assert (mean, n, overlap.blocks()) == (2.5, 4, 2)

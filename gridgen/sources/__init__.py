@@ -62,7 +62,7 @@ def find_logs(
     seen: set[Path] = set()
     for raw in paths:
         path = Path(raw)
-        if not path.exists():
+        if not path.exists() and not any(cls.detect(path) for cls in candidates):  # a nuScenes scene path
             raise ReaderError(path, "no such file or directory")
         found = False
         for cls in candidates:
@@ -80,8 +80,11 @@ def find_logs(
                         raise error from None
                     errors.append(error)
         if not found:
+            reason = getattr(candidates[0], "unclaimed_reason", None) if fmt else None  # --format forced
             raise ReaderError(
-                path, f"no log of a known format found (formats: {', '.join(sorted(_SOURCES))})"
+                path,
+                (reason(path) if reason else None)
+                or f"no log of a known format found (formats: {', '.join(sorted(_SOURCES))})",
             )
     return logs
 

@@ -14,7 +14,13 @@ import numpy as np
 from gridgen.errors import FrameError, FrameErrorHandler, UsageError, raise_error
 from gridgen.frame import Frame
 
-POSE_MODES = ("auto", "identity", "icp")
+POSE_MODES = ("auto", "identity", "icp", "kiss-icp")
+ESTIMATED_POSES = ("icp", "kiss-icp")  # modes that estimate the poses (gridgen.icp.posed_frames)
+KISS_ICP_SETTINGS = ("min_range_m", "max_range_m")  # the [icp] settings --poses kiss-icp uses
+# what a "no poses" message suggests (benchmarks/bench_odometry.py: gridgen's ICP ties KISS-ICP on the
+# real KITTI sweeps, is ~6x more accurate per sweep on synthetic drives, never lost track where KISS-ICP
+# stuck at standstill (classic world), and needs no extra)
+ESTIMATE_HINT = "--poses icp (or --poses kiss-icp, with the kiss-icp extra)"
 OLD_POSE_NAMES = {
     "lidar-odometry": "icp"
 }  # deprecated spellings (shards written before the rename record them)
@@ -79,7 +85,8 @@ class SourceOptions:
     Attributes:
         poses: ``auto`` uses the log's own poses and refuses a log that has none; ``identity`` uses the
             identity pose for every sweep; ``icp`` estimates poses by ICP (``gridgen.icp``; faster with the
-            open3d extra). The old name ``lidar-odometry`` is read as ``icp``.
+            open3d extra); ``kiss-icp`` by KISS-ICP (``gridgen.kiss_odometry``, the kiss-icp extra). The
+            old name ``lidar-odometry`` is read as ``icp``.
         nominal_rate_hz: sweep rate assumed when a log has no timestamps (only with ``allow_nominal_time``).
         allow_nominal_time: accept a log without timestamps and number its sweeps at ``nominal_rate_hz``.
         pointcloud_topic: ROS/MCAP topic of the sweeps (auto-detected when None).
@@ -89,7 +96,9 @@ class SourceOptions:
         returns: Waymo range-image returns: ``first`` or ``both``.
         pose_file: KITTI-format pose file for point-cloud folders (PCD/PLY).
         icp: ``IcpSettings`` fields (``[icp]`` of the grid configuration) for ``poses="icp"`` as
-            ``--icp KEY=VALUE`` pairs; with any other pose mode an ICP setting is refused (it does nothing).
+            ``--icp KEY=VALUE`` pairs; ``kiss-icp`` takes only ``KISS_ICP_SETTINGS``; with any other pose
+            mode an ICP setting is refused (it does nothing).
+        every_sweep: nuScenes: read every LIDAR_TOP sweep (20 Hz), not every second one (10 Hz, the default).
     """
 
     poses: str = "auto"
@@ -102,11 +111,17 @@ class SourceOptions:
     returns: str = "first"
     pose_file: Path | None = None
     icp: tuple[tuple[str, str], ...] = ()
+    every_sweep: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "poses", OLD_POSE_NAMES.get(self.poses, self.poses))
-        if self.icp and self.poses != "icp":
-            raise UsageError("--icp settings are only used with --poses icp")
+        if self.icp and self.poses not in ESTIMATED_POSES:
+            raise UsageError("--icp settings are only used with --poses icp or --poses kiss-icp")
+        unused = [key for key, _ in self.icp if self.poses == "kiss-icp" and key not in KISS_ICP_SETTINGS]
+        if unused:
+            raise UsageError(
+                f"--icp {unused[0]}: not used by --poses kiss-icp (it takes {', '.join(KISS_ICP_SETTINGS)})"
+            )
         if self.poses not in POSE_MODES:
             raise UsageError(f"poses must be one of {POSE_MODES}, got {self.poses!r}")
         if self.returns not in ("first", "both"):
@@ -124,6 +139,7 @@ OPTION_FLAGS = {
     "lidars": "--lidar",
     "returns": "--returns",
     "pose_file": "--pose-file",
+    "every_sweep": "--every-sweep",
 }
 """The command-line flag of each format-specific reader option."""
 

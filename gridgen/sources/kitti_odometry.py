@@ -16,6 +16,7 @@ from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
 from gridgen.sources import register_source
 from gridgen.sources.base import (
+    ESTIMATE_HINT,
     FrameErrorHandler,
     LogSource,
     check_time_ns,
@@ -90,14 +91,14 @@ class KittiOdometrySource(LogSource):
 
     def _poses(self) -> list[np.ndarray | str] | None:
         """Per-sweep velodyne poses (or problems), or None when the identity is used for every sweep."""
-        if self.options.poses in ("identity", "icp"):
+        if self.options.poses != "auto":
             return None
         pose_path = self.pose_file()
         if not pose_path.is_file():
             raise ReaderError(
                 pose_path,
                 "no ground-truth poses for this sequence (only sequences 00-10 have them); "
-                "pass --pose-file, or --poses identity or --poses icp",
+                f"pass --pose-file, or --poses identity or {ESTIMATE_HINT}",
             )
         tr = read_calib_tr(self.path / "calib.txt")
         return [p if isinstance(p, str) else velodyne_poses(p, tr) for p in read_pose_file(pose_path)]

@@ -19,6 +19,7 @@ from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import BOX_DTYPE, Frame, empty_boxes, is_moving
 from gridgen.sources import register_source
 from gridgen.sources.base import (
+    ESTIMATE_HINT,
     FrameErrorHandler,
     LogSource,
     check_time_ns,
@@ -136,7 +137,7 @@ class KittiRawDrive(LogSource):
             raise ReaderError(
                 self.path,
                 "drive has no oxts/ folder, so it has no poses; download the drive's oxts data, or pass "
-                "--poses identity (no ego-motion) or --poses icp (ICP estimate)",
+                f"--poses identity (no ego-motion) or {ESTIMATE_HINT}",
             )
 
     @classmethod

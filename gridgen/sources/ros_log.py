@@ -23,14 +23,14 @@ import numpy as np
 
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
-from gridgen.sources.base import FrameErrorHandler, LogSource, raise_error
+from gridgen.sources.base import ESTIMATE_HINT, FrameErrorHandler, LogSource, raise_error
 from gridgen.sources.pointcloud2 import decode_message
 from gridgen.sources.tf import TfBuffer, TfError, TfExtrapolationError, frame_name
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 TFMESSAGE = "tf2_msgs/msg/TFMessage"
 ODOMETRY = "nav_msgs/msg/Odometry"
-POSE_FLAGS = "--poses identity, --odom-topic TOPIC or --poses icp"
+POSE_FLAGS = f"--poses identity, --odom-topic TOPIC or {ESTIMATE_HINT}"
 
 
 @dataclass(frozen=True)
@@ -283,7 +283,7 @@ class RosLogSource(LogSource):
     def pose_source(self, log: MessageLog, topics: dict[str, Topic]) -> PoseSource:
         """Where the sweeps' poses come from, following ``options.poses`` and the topics at hand."""
         opts = self.options
-        if opts.poses in ("identity", "icp"):  # the log's own poses are not used
+        if opts.poses != "auto":  # identity or estimated: the log's own poses are not used
             return PoseSource(self.path, None, None, opts.poses)
         tf_topics = sorted(t.name for t in topics.values() if t.msgtype == TFMESSAGE)
         odom_topics = sorted(t.name for t in topics.values() if t.msgtype == ODOMETRY)

@@ -22,7 +22,7 @@ import numpy as np
 
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
-from gridgen.sources.base import FrameErrorHandler, LogSource, identity_with_file, raise_error
+from gridgen.sources.base import ESTIMATE_HINT, FrameErrorHandler, LogSource, identity_with_file, raise_error
 from gridgen.sources.kitti_text import read_pose_file, read_times
 
 
@@ -115,7 +115,7 @@ class SweepFolderSource(LogSource):
         if not pose_path.is_file():
             raise ReaderError(
                 pose_path,
-                "no pose file; pass --pose-file (KITTI format), or --poses identity or --poses icp",
+                f"no pose file; pass --pose-file (KITTI format), or --poses identity or {ESTIMATE_HINT}",
             )
         return read_pose_file(pose_path)
 

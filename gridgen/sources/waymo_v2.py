@@ -24,7 +24,7 @@ from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame, empty_boxes
 from gridgen.geometry import invert
 from gridgen.sources import register_source
-from gridgen.sources.base import FrameErrorHandler, LogSource, check_time_ns, raise_error
+from gridgen.sources.base import ESTIMATE_HINT, FrameErrorHandler, LogSource, check_time_ns, raise_error
 from gridgen.sources.waymo_geometry import (
     LASER_IDS,
     LASER_NAMES,
@@ -196,7 +196,9 @@ class WaymoV2Source(LogSource):
         calibrations = read_lidar_calibration(calib_path)
         pose_path = self.component("vehicle_pose")
         if self.options.poses == "auto" and not pose_path.is_file():
-            raise ReaderError(pose_path, "no vehicle_pose component; pass --poses identity or --poses icp")
+            raise ReaderError(
+                pose_path, f"no vehicle_pose component; pass --poses identity or {ESTIMATE_HINT}"
+            )
         # the frame poses also serve to undo the TOP lidar's rolling shutter, whatever the pose mode
         vehicle_poses = read_vehicle_poses(pose_path) if pose_path.is_file() else {}
         reading = _SegmentReading(
