@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import re
-import struct
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -41,6 +40,7 @@ from gridgen.frame import Frame
 from gridgen.sources import register_source
 from gridgen.sources.base import FrameErrorHandler, LogSource, SourceOptions, identity_with_file, raise_error
 from gridgen.sources.kitti_text import read_pose_file
+from gridgen.sources.pcap import Truncated, read_capture
 
 OUSTER_HINT = (
     "reading Ouster captures needs ouster-sdk: pip install --no-deps 'ouster-sdk==1.0.1' more-itertools "
@@ -80,7 +80,6 @@ def ouster_sdk(path: object) -> SimpleNamespace:
 class PcapSummary:
     """What a walk over a pcap's record headers found: UDP datagrams by (port, payload size) and a cut."""
 
-    records: int
     datagrams: Counter
     truncated_at: tuple[int, int] | None  # (record number, byte offset) of a record cut short
 
@@ -102,68 +101,17 @@ class PcapSummary:
         return total > 0 and velodyne * 2 > total
 
 
-_LINK_HEADER = {0: 4, 1: 14, 101: 0, 113: 16, 228: 0, 276: 20}  # NULL, Ethernet, raw, SLL, raw IPv4, SLL2
-
-
 def scan_pcap(path: Path, limit: int | None = None) -> PcapSummary:
-    """Walk the record headers of a libpcap file (``limit`` records at most), counting UDP datagrams from
-    the first fragment of each (its UDP length is the datagram's); ValueError when it is no libpcap file."""
-    with Path(path).open("rb") as f:
-        head = f.read(24)
-        if len(head) < 24:
-            raise ValueError("not a pcap file (shorter than its 24-byte header)")
-        magic = head[:4]
-        if magic in (b"\xd4\xc3\xb2\xa1", b"\x4d\x3c\xb2\xa1"):
-            order = "<"
-        elif magic in (b"\xa1\xb2\xc3\xd4", b"\xa1\xb2\x3c\x4d"):
-            order = ">"
-        elif magic == b"\x0a\x0d\x0d\x0a":
-            raise ValueError("a pcapng file; save the capture as libpcap (.pcap)")
+    """Walk the record headers of a libpcap file (``limit`` records at most), counting its UDP datagrams;
+    ValueError when it is no libpcap file."""
+    datagrams: Counter = Counter()
+    cut = None
+    for item in read_capture(path, limit, payloads=False):
+        if isinstance(item, Truncated):
+            cut = (item.record - 1, item.offset)
         else:
-            raise ValueError("not a pcap file (no libpcap magic)")
-        link = struct.unpack(order + "I", head[20:24])[0] & 0x0FFFFFFF
-        size = Path(path).stat().st_size
-        datagrams: Counter = Counter()
-        offset, records = 24, 0
-        while offset < size and (limit is None or records < limit):
-            header = f.read(16)
-            if len(header) < 16:
-                return PcapSummary(records, datagrams, (records, offset))
-            incl = struct.unpack(order + "IIII", header)[2]
-            if offset + 16 + incl > size:
-                return PcapSummary(records, datagrams, (records, offset))
-            body = f.read(min(incl, 64))
-            datagram = _udp_datagram(body, link)
-            if datagram is not None:
-                datagrams[datagram] += 1
-            offset += 16 + incl
-            f.seek(offset)
-            records += 1
-        return PcapSummary(records, datagrams, None)
-
-
-def _udp_datagram(frame: bytes, link: int) -> tuple[int, int] | None:
-    """(destination port, payload size) of the UDP datagram starting in this frame, or None."""
-    start = _LINK_HEADER.get(link)
-    if start is None:
-        return None
-    if link == 1:
-        ethertype = frame[12:14]
-        while ethertype in (b"\x81\x00", b"\x88\xa8") and len(frame) >= start + 4:  # VLAN tags
-            ethertype = frame[start + 2 : start + 4]
-            start += 4
-        if ethertype != b"\x08\x00":
-            return None
-    ip = frame[start:]
-    if len(ip) < 28 or ip[0] >> 4 != 4 or ip[9] != 17:
-        return None
-    if struct.unpack(">H", ip[6:8])[0] & 0x1FFF:  # a later fragment: no UDP header
-        return None
-    udp = ip[(ip[0] & 0x0F) * 4 :]
-    if len(udp) < 8:
-        return None
-    port, length = struct.unpack(">HH", udp[2:6])
-    return port, length - 8
+            datagrams[(item.port, item.size)] += 1
+    return PcapSummary(datagrams, cut)
 
 
 # ------------------------------------------------------------------------------------------- metadata

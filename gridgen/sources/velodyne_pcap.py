@@ -41,6 +41,7 @@ from gridgen.sources.base import (
     raise_error,
 )
 from gridgen.sources.kitti_text import read_pose_file
+from gridgen.sources.pcap import Datagram, Truncated, read_capture
 from gridgen.sources.points import finite_points
 
 DATA_BYTES = 1206  # 12 blocks × (2 flag + 2 azimuth + 32 × 3) + 4 timestamp + 2 factory bytes
@@ -56,14 +57,6 @@ POSE_HINT = (
     "or --pose-file (KITTI format, one line per revolution)"
 )
 
-_MAGIC = {
-    b"\xd4\xc3\xb2\xa1": ("<", 1000),
-    b"\xa1\xb2\xc3\xd4": (">", 1000),
-    b"\x4d\x3c\xb2\xa1": ("<", 1),
-    b"\xa1\xb2\x3c\x4d": (">", 1),
-}
-_LINK_HEADER = {0: 4, 1: 14, 101: 0, 113: 16, 228: 0, 276: 20}  # NULL, Ethernet, raw, SLL, raw IPv4, SLL2
-
 
 def velodyne_decoder(path: object) -> ModuleType:
     """The ``velodyne_decoder`` module, or a ReaderError naming the extra to install."""
@@ -72,89 +65,6 @@ def velodyne_decoder(path: object) -> ModuleType:
     except ImportError:
         raise ReaderError(path, f"reading Velodyne captures needs velodyne-decoder: {INSTALL_HINT}") from None
     return velodyne_decoder
-
-
-# ------------------------------------------------------------------------------------------------ pcap
-
-
-@dataclass(frozen=True)
-class Datagram:
-    """One UDP datagram of a capture: capture time, source, destination port, declared payload size and
-    the payload bytes captured (fewer than ``size`` when the packet was cut)."""
-
-    host_ns: int
-    source: tuple[bytes, int]
-    port: int
-    size: int
-    payload: bytes
-
-    @property
-    def cut(self) -> bool:
-        """Whether fewer bytes were captured than the datagram holds."""
-        return len(self.payload) < self.size
-
-
-@dataclass(frozen=True)
-class Truncated:
-    """The file ends inside a record: ``problem`` says where."""
-
-    problem: str
-
-
-def read_capture(path: Path, limit: int | None = None) -> Iterator[Datagram | Truncated]:
-    """The UDP datagrams of a libpcap file in record order (``limit`` records at most), then a
-    :class:`Truncated` when the file ends inside a record; ValueError when it is no libpcap file."""
-    with Path(path).open("rb") as f:
-        head = f.read(24)
-        if len(head) < 24:
-            raise ValueError(f"not a pcap file ({len(head)} bytes, shorter than the 24-byte header)")
-        if head[:4] == b"\x0a\x0d\x0d\x0a":
-            raise ValueError("a pcapng file; save the capture as libpcap (.pcap), e.g. editcap -F pcap")
-        if head[:4] not in _MAGIC:
-            raise ValueError("not a pcap file (no libpcap magic)")
-        order, ns_per_tick = _MAGIC[head[:4]]
-        link = struct.unpack(order + "I", head[20:24])[0] & 0x0FFFFFFF
-        record = struct.Struct(order + "IIII")
-        count = 0
-        while limit is None or count < limit:
-            header = f.read(16)
-            if not header:
-                return
-            if len(header) < 16:
-                yield Truncated(f"the file ends inside the header of record {count + 1}")
-                return
-            sec, frac, incl, orig = record.unpack(header)
-            frame = f.read(incl)
-            if len(frame) < incl:
-                yield Truncated(f"the file ends inside record {count + 1} ({len(frame)} of its {incl} bytes)")
-                return
-            count += 1
-            datagram = udp_datagram(frame, link, sec * 1_000_000_000 + frac * ns_per_tick)
-            if datagram is not None:
-                yield datagram
-
-
-def udp_datagram(frame: bytes, link: int, host_ns: int) -> Datagram | None:
-    """The UDP datagram (IPv4, first fragment) carried by one captured frame, or None."""
-    start = _LINK_HEADER.get(link)
-    if start is None or len(frame) < start + 28:
-        return None
-    if link == 1:
-        ethertype = frame[12:14]
-        while ethertype in (b"\x81\x00", b"\x88\xa8") and len(frame) >= start + 4:  # VLAN tags
-            ethertype = frame[start + 2 : start + 4]
-            start += 4
-        if ethertype != b"\x08\x00":
-            return None
-    ip = frame[start:]
-    if len(ip) < 28 or ip[0] >> 4 != 4 or ip[9] != 17 or struct.unpack(">H", ip[6:8])[0] & 0x1FFF:
-        return None
-    udp = ip[(ip[0] & 0x0F) * 4 :]
-    if len(udp) < 8:
-        return None
-    sport, dport, length = struct.unpack(">HHH", udp[:6])
-    size = max(length - 8, 0)
-    return Datagram(host_ns, (bytes(ip[12:16]), sport), dport, size, bytes(udp[8 : 8 + size]))
 
 
 @dataclass(frozen=True)

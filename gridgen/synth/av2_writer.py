@@ -26,7 +26,7 @@ import pyarrow as pa
 import pyarrow.feather as feather
 
 from gridgen.geometry import matrix_to_quaternion, quaternion_to_matrix
-from gridgen.synth.drive import FRAME_PERIOD_NS, SENSOR_HEIGHT_M, SimFrame, progress_hook, simulate_drive
+from gridgen.synth.drive import FRAME_PERIOD_NS, SENSOR_HEIGHT_M, SimFrame, simulated_drives
 from gridgen.synth.lidar import LidarModel
 
 UP_LIDAR_QUATERNION_WXYZ = (0.999987, 0.0, 0.0, -0.005085)  # AV2's up_lidar, yawed 0.58° right
@@ -243,16 +243,12 @@ def synthesize_av2(
     """
     from gridgen.synth.variation import profile_for
 
-    if drives < 1 or frames < 1:
-        raise ValueError(f"drives and frames must be >= 1, got drives={drives}, frames={frames}")
-    hook = progress_hook(progress)
     paths = []
-    for d in range(drives):
+    for d, sweeps in simulated_drives(seed, drives, frames, world, progress):
         sensor = profile_for(world, seed, d).sensor
         writer = Av2LogWriter(out_dir, log_id(seed, d), sensor.height_m, sensor.lidar)
-        for frame in simulate_drive(seed, frames, drive=d, world=world):
+        for frame in sweeps:
             writer.add(frame)
-            hook(1)
         paths.append(writer.close())
     return paths
 

@@ -320,3 +320,28 @@ def progress_hook(progress: Any) -> Callable[[int], object]:
     if hasattr(progress, "update"):
         return progress.update
     return progress
+
+
+def simulated_drives(
+    seed: int,
+    drives: int,
+    frames: int,
+    world: str = "varied",
+    progress: Any = None,
+    lidar: Callable[[int], LidarModel | None] | None = None,
+) -> Iterator[tuple[int, Iterator[SimFrame]]]:
+    """(drive number from 0, its sweeps) of each of ``drives`` drives of the world of ``seed``: the loop every
+    log writer runs, with the sizes checked first and every sweep counted into ``progress`` (as
+    :func:`progress_hook`) once the writer has taken it. ``lidar(drive)`` replaces a drive's drawn sensor."""
+    if drives < 1 or frames < 1:
+        raise ValueError(f"drives and frames must be >= 1, got drives={drives}, frames={frames}")
+    hook = progress_hook(progress)
+    for d in range(drives):
+        sensor = lidar(d) if lidar is not None else None
+        yield d, _counted(simulate_drive(seed, frames, drive=d, lidar=sensor, world=world), hook)
+
+
+def _counted(sweeps: Iterator[SimFrame], hook: Callable[[int], object]) -> Iterator[SimFrame]:
+    for frame in sweeps:
+        yield frame
+        hook(1)

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from gridgen.synth.drive import IMU_TO_VELO_R, IMU_TO_VELO_T, SimFrame, progress_hook, simulate_drive
+from gridgen.synth.drive import IMU_TO_VELO_R, IMU_TO_VELO_T, SimFrame, simulated_drives
 
 # The synthetic world's date folder: no real KITTI drive has it, so a synthetic drive never passes for
 # one of the paper's split drives (2011_09_26_drive_0005, ...). The calibration is the real 2011_09_26 one.
@@ -400,14 +400,10 @@ def synthesize_kitti(
     ``progress`` is a callable called with 1 after every sweep written (e.g. ``tqdm.update``), or a
     tqdm-like object whose ``update`` is called that way.
     """
-    if drives < 1 or frames < 1:
-        raise ValueError(f"drives and frames must be >= 1, got drives={drives}, frames={frames}")
-    hook = progress_hook(progress)
     paths = []
-    for d in range(drives):
+    for d, sweeps in simulated_drives(seed, drives, frames, world, progress):
         writer = KittiRawWriter(out_dir, d + 1)
-        for frame in simulate_drive(seed, frames, drive=d, world=world):
+        for frame in sweeps:
             writer.add(frame)
-            hook(1)
         paths.append(writer.close())
     return paths

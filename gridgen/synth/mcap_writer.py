@@ -9,7 +9,7 @@ on ``/tf`` and ``/tf_static``, Odometry on ``/odom`` (see :mod:`gridgen.synth.ro
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Collection, Iterable, Iterator
+from collections.abc import Callable, Collection, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -112,22 +112,12 @@ def synthesize(
     world: str = "varied",
 ) -> list[Path]:
     """Simulate the drives of world ``seed``; write each with ``write`` as ``drive_NNNN<suffix>``."""
-    from gridgen.synth.drive import progress_hook, simulate_drive
+    from gridgen.synth.drive import simulated_drives
 
-    if drives < 1 or frames < 1:
-        raise ValueError(f"drives and frames must be >= 1, got drives={drives}, frames={frames}")
-    hook = progress_hook(progress)
-    paths = []
-    for d in range(drives):
-
-        def counted(sim: Iterable[DriveFrame]) -> Iterator[DriveFrame]:
-            for frame in sim:
-                yield frame
-                hook(1)
-
-        sim = counted(simulate_drive(seed, frames, drive=d, world=world))
-        paths.append(write(sim, Path(out_dir) / f"drive_{d + 1:04d}{suffix}"))
-    return paths
+    return [
+        write(sweeps, Path(out_dir) / f"drive_{d + 1:04d}{suffix}")
+        for d, sweeps in simulated_drives(seed, drives, frames, world, progress)
+    ]
 
 
 __all__ = ["offered_qos", "synthesize", "synthesize_mcap", "write_mcap"]

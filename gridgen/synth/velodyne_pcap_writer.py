@@ -347,22 +347,18 @@ def synthesize_velodyne_pcap(
     world: str = "varied",
 ) -> list[Path]:
     """Write ``drives`` simulated drives as HDL-32E captures ``drive_NNNN_velodyne.pcap``; their paths."""
-    from gridgen.synth.drive import progress_hook, simulate_drive
+    from gridgen.synth.drive import simulated_drives
     from gridgen.synth.variation import profile_for
 
-    hook = progress_hook(progress)
-    out = Path(out_dir)
-    written = []
-    for drive in range(drives):
-        beams = beams_for(HDL32E, profile_for(world, seed, drive).sensor.lidar)
+    def lidar(drive: int) -> VelodyneBeams:
+        return beams_for(HDL32E, profile_for(world, seed, drive).sensor.lidar)
 
-        def sweeps(drive: int = drive, beams: VelodyneBeams = beams) -> Iterator[tuple[int, np.ndarray]]:
-            for frame in simulate_drive(seed, frames, drive=drive, lidar=beams, world=world):
-                yield frame.t_ns, frame.points
-                hook(1)
-
-        written.append(write_velodyne_pcap(out / f"drive_{drive + 1:04d}_velodyne.pcap", sweeps()))
-    return written
+    return [
+        write_velodyne_pcap(
+            Path(out_dir) / f"drive_{d + 1:04d}_velodyne.pcap", ((f.t_ns, f.points) for f in sweeps)
+        )
+        for d, sweeps in simulated_drives(seed, drives, frames, world, progress, lidar)
+    ]
 
 
 __all__ = [
