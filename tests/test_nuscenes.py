@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -26,7 +27,8 @@ from gridgen.sources.waymo_geometry import track_id
 from gridgen.synth.drive import simulate_drive
 from gridgen.synth.nuscenes_writer import NuScenesWriter
 
-nuscenes = pytest.importorskip("nuscenes", reason="the nuScenes devkit (nuscenes-devkit) is not installed")
+if not os.environ.get("CI"):  # ./run installs the devkit, so under CI a missing one fails instead of skipping
+    pytest.importorskip("nuscenes.nuscenes", reason="the nuScenes devkit (nuscenes-devkit) is not installed")
 from nuscenes.nuscenes import NuScenes  # noqa: E402
 from nuscenes.utils.data_classes import LidarPointCloud  # noqa: E402
 from nuscenes.utils.geometry_utils import transform_matrix  # noqa: E402
