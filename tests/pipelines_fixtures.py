@@ -196,3 +196,43 @@ if __name__ == "__main__":
     register_test_models()
     sys.argv[0] = "train-models"
     app()
+
+
+CPU_STYLE_RUN = {"n_context": 5, "window": 8, "pool": 2, "crop": 0}
+"""The window settings of the tiny checkpoints the stream and reader tests run (grids pooled 2×)."""
+
+
+def save_tiny_prednet(
+    path: Path,
+    config: dict | None = None,
+    model_kwargs: dict | None = None,
+    jitter: float = 0.0,
+    seed: int = 0,
+) -> Path:
+    """A checkpoint of the tiny test PredNet (``test_models.TINY_PREDNET`` unless ``model_kwargs``) at
+    ``path``, with ``config``'s window settings: what the stream, export and reader tests run a model
+    from. ``jitter`` perturbs its weights so that its predictions move."""
+    from test_models import TINY_PREDNET
+
+    from models.layers import GATE_ORDER
+
+    kwargs = model_kwargs or TINY_PREDNET
+    torch.manual_seed(seed)
+    model = models.build("prednet", **kwargs)
+    if jitter:
+        with torch.no_grad():
+            for p in model.parameters():
+                p.add_(jitter * torch.randn_like(p))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(
+        {
+            "model_name": "prednet",
+            "model_kwargs": kwargs,
+            "model": model.state_dict(),
+            "gate_order": GATE_ORDER,
+            "config": config or CPU_STYLE_RUN,
+        },
+        path,
+    )
+    return path

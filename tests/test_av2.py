@@ -281,18 +281,11 @@ def test_synthetic_logs_convert_to_verified_shards(synth_root, tmp_path) -> None
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory) -> Path:
     """A small PredNet checkpoint on grids pooled 2× (as tests/test_stream.py makes one)."""
-    torch = pytest.importorskip("torch")
-    from test_models import TINY_PREDNET
+    pytest.importorskip("torch")
+    from pipelines_fixtures import save_tiny_prednet
 
-    import models
-    from models.layers import GATE_ORDER
-
-    torch.manual_seed(0)
-    model = models.build("prednet", **TINY_PREDNET)
     run_dir = tmp_path_factory.mktemp("av2_run")
-    config = {"n_context": 2, "window": 4, "pool": 2, "crop": 0}
-    payload = {"model_name": "prednet", "model_kwargs": TINY_PREDNET, "model": model.state_dict()}
-    torch.save({**payload, "gate_order": GATE_ORDER, "config": config}, run_dir / "best.pt")
+    save_tiny_prednet(run_dir / "best.pt", {"n_context": 2, "window": 4, "pool": 2, "crop": 0})
     return run_dir
 
 

@@ -408,26 +408,10 @@ def test_export_points_takes_the_real_pcaps_sweeps(real_shards, tmp_path) -> Non
 
 @pytest.mark.realdata
 def test_stream_replays_the_real_osf(tmp_path) -> None:
-    torch = pytest.importorskip("torch")
-    from test_models import TINY_PREDNET
+    pytest.importorskip("torch")
+    from pipelines_fixtures import save_tiny_prednet
 
-    import models
-    from models.layers import GATE_ORDER
-
-    torch.manual_seed(0)
-    model = models.build("prednet", **TINY_PREDNET)
-    run = tmp_path / "run"
-    run.mkdir()
-    torch.save(
-        {
-            "model_name": "prednet",
-            "model_kwargs": TINY_PREDNET,
-            "model": model.state_dict(),
-            "gate_order": GATE_ORDER,
-            "config": {"n_context": 5, "window": 8, "pool": 2, "crop": 0},
-        },
-        run / "best.pt",
-    )
+    run = save_tiny_prednet(tmp_path / "run" / "best.pt").parent
     args = [
         real(TEN_SCANS),
         "--checkpoint",

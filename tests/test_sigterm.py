@@ -69,27 +69,15 @@ def test_convert_with_workers_stops_on_sigterm_and_a_rerun_resumes(tmp_path) -> 
 
 
 def test_stream_stops_on_sigterm_leaving_no_partial_file(tmp_path) -> None:
-    import torch
+    from pipelines_fixtures import save_tiny_prednet
     from test_models import TINY_PREDNET
 
-    import models
     from gridgen.synth import synthesize_kitti
-    from models.layers import GATE_ORDER
 
     synthesize_kitti(tmp_path / "logs", drives=1, frames=40, seed=3, world="classic")
     log = next(p for p in (tmp_path / "logs").rglob("*_drive_*_sync") if p.is_dir())
     kwargs = {**TINY_PREDNET, "input_size": [64, 64]}  # the default 128² grid, pooled 2×
-    checkpoint = tmp_path / "tiny.pt"
-    torch.save(
-        {
-            "model_name": "prednet",
-            "model_kwargs": kwargs,
-            "model": models.build("prednet", **kwargs).state_dict(),
-            "gate_order": GATE_ORDER,
-            "config": {"n_context": 5, "window": 8, "pool": 2, "crop": 0},
-        },
-        checkpoint,
-    )
+    checkpoint = save_tiny_prednet(tmp_path / "tiny.pt", model_kwargs=kwargs)
     out = tmp_path / "live.mcap"
     args = [
         str(log),

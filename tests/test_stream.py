@@ -14,10 +14,9 @@ import numpy as np
 import pytest
 import torch
 from mcap.reader import make_reader
-from test_models import TINY_PREDNET
+from pipelines_fixtures import save_tiny_prednet
 from typer.testing import CliRunner
 
-import models
 from gridgen.cli import app as gridgen_app
 from gridgen.convert import ConvertOptions, convert
 from gridgen.presets import load_config
@@ -42,23 +41,7 @@ def drive(tmp_path_factory):
     synthesize_kitti(root / "logs", drives=1, frames=FRAMES, seed=3, world="classic")
     log = next(p for p in (root / "logs").rglob("*_drive_*_sync") if p.is_dir())
     (result,) = convert([log], ConvertOptions(output=root / "shards"), progress=False)
-    torch.manual_seed(0)
-    model = models.build("prednet", **TINY_PREDNET)
-    with torch.no_grad():
-        for p in model.parameters():
-            p.add_(0.05 * torch.randn_like(p))
-    checkpoint = root / "run" / "best.pt"
-    checkpoint.parent.mkdir()
-    torch.save(
-        {
-            "model_name": "prednet",
-            "model_kwargs": TINY_PREDNET,
-            "model": model.state_dict(),
-            "gate_order": GATE_ORDER,
-            "config": {"n_context": 5, "window": 8, "pool": 2, "crop": 0},
-        },
-        checkpoint,
-    )
+    checkpoint = save_tiny_prednet(root / "run" / "best.pt", jitter=0.05)
     return {"log": log, "shard": result.shard, "run": checkpoint.parent, "root": root}
 
 

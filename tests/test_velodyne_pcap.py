@@ -327,26 +327,12 @@ def test_export_points_and_stream_replay_a_capture(hdl32, tmp_path) -> None:
 
 def stream_capture(path: Path, tmp_path: Path):
     """``gridgen stream``'s engine on a capture at its recorded rate, with a tiny PredNet checkpoint."""
-    torch = pytest.importorskip("torch")
-    from test_models import TINY_PREDNET
+    pytest.importorskip("torch")
+    from pipelines_fixtures import save_tiny_prednet
 
-    import models
-    from models.layers import GATE_ORDER
     from pipelines.stream import StreamOptions, stream
 
-    model = models.build("prednet", **TINY_PREDNET)
-    run = tmp_path / "run"
-    run.mkdir()
-    torch.save(
-        {
-            "model_name": "prednet",
-            "model_kwargs": TINY_PREDNET,
-            "model": model.state_dict(),
-            "gate_order": GATE_ORDER,
-            "config": {"n_context": 5, "window": 8, "pool": 2, "crop": 0},
-        },
-        run / "best.pt",
-    )
+    run = save_tiny_prednet(tmp_path / "run" / "best.pt").parent
     options = StreamOptions(rate=1.0, horizon=2, out=tmp_path / "s.mcap", compile=False, policy="queue")
     return stream(path, run, options)
 

@@ -38,6 +38,7 @@ calibration or annotation table fails the log with one line naming the file.
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Iterator
 from pathlib import Path
@@ -46,10 +47,17 @@ import numba
 import numpy as np
 import pyarrow as pa
 import pyarrow.feather as feather
+import pyarrow.ipc
 
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame, empty_boxes, is_moving
-from gridgen.geometry import invert, matrix_to_quaternion, quaternion_to_matrix, slerp
+from gridgen.geometry import (
+    invert,
+    matrix_to_quaternion,
+    quaternion_to_matrix,
+    quaternions_to_matrices,
+    slerp,
+)
 from gridgen.sources import register_source
 from gridgen.sources.base import FrameErrorHandler, LogSource, raise_error, rigid_transform_problem
 from gridgen.sources.points import check_regular_file
@@ -105,22 +113,23 @@ them); any other category is ``unknown``."""
 
 
 def read_feather_table(path: Path, columns: tuple[str, ...], frame: int | None = None) -> pa.Table:
-    """The ``columns`` of a Feather (Arrow IPC) file; a missing, cut or incomplete file raises
-    ``FrameError`` (with ``frame``) or ``ReaderError`` naming it."""
+    """The ``columns`` of a Feather (Arrow IPC) file, the others left unread; a missing, cut or incomplete
+    file raises ``FrameError`` (with ``frame``) or ``ReaderError`` naming it."""
     error = ReaderError if frame is None else FrameError
     try:
         if frame is not None:
             check_regular_file(path, frame)
-        table = feather.read_table(path)
+        with pa.memory_map(str(path)) as source:
+            names = pyarrow.ipc.open_file(source).schema.names
+        missing = [c for c in columns if c not in names]
+        if missing:
+            raise error(path, f"missing columns {missing} (has {names})", frame=frame)
+        table = feather.read_table(path, columns=list(columns))
     except FileNotFoundError:
         raise error(path, "file is missing", frame=frame) from None
     except (OSError, pa.ArrowException) as exc:
         text = " ".join(str(exc).split()) or type(exc).__name__
         raise error(path, f"cannot read Feather table (cut or damaged file?): {text}", frame=frame) from None
-    missing = [c for c in columns if c not in table.column_names]
-    if missing:
-        raise error(path, f"missing columns {missing} (has {table.column_names})", frame=frame)
-    table = table.select(list(columns))
     problem = column_problem(table)
     if problem is not None:
         raise error(path, problem, frame=frame)
@@ -152,13 +161,9 @@ def numbers(table: pa.Table, name: str, dtype: type = np.float64) -> np.ndarray:
 
 def quaternion_matrices(table: pa.Table) -> np.ndarray:
     """(N, 4, 4) transforms of the rows' ``qw, qx, qy, qz, tx_m, ty_m, tz_m`` (quaternions normalised)."""
-    q = np.stack([numbers(table, c) for c in ("qw", "qx", "qy", "qz")], axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        w, x, y, z = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
+    q = np.stack([numbers(table, c) for c in ("qx", "qy", "qz", "qw")], axis=1)
     out = np.zeros((len(q), 4, 4))
-    out[:, 0, :3] = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=1)
-    out[:, 1, :3] = np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=1)
-    out[:, 2, :3] = np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1)
+    out[:, :3, :3] = quaternions_to_matrices(q)
     out[:, :3, 3] = np.stack([numbers(table, c) for c in ("tx_m", "ty_m", "tz_m")], axis=1)
     out[:, 3, 3] = 1.0
     return out
@@ -226,12 +231,16 @@ class Annotations:
         self.times = numbers(table, "timestamp_ns", np.int64)
         self.ego_from_box = quaternion_matrices(table)
         self.sizes = np.stack([numbers(table, c) for c in ("length_m", "width_m", "height_m")], axis=1)
-        self.categories = [CATEGORIES.get(str(c), b"unknown") for c in table.column("category").to_pylist()]
+        self.categories = np.array(
+            [CATEGORIES.get(str(c), b"unknown") for c in table.column("category").to_pylist()], dtype="S16"
+        )
         uuids, tracks = np.unique(
             np.array(table.column("track_uuid").to_pylist(), dtype=str), return_inverse=True
         )
         self.track_ids = np.array([track_id(str(u)) for u in uuids], dtype=np.int64)[tracks]
         self.speeds = track_speeds(self.times, tracks, self.ego_from_box[:, :3, 3], poses)
+        pairs = zip(self.categories, self.speeds, strict=True)
+        self.moving = np.array([is_moving(c, float(v)) for c, v in pairs], dtype=bool)
         self.finite = np.isfinite(self.ego_from_box).all(axis=(1, 2)) & np.isfinite(self.sizes).all(axis=1)
         order = np.argsort(self.times, kind="stable")
         cuts = np.flatnonzero(np.diff(self.times[order])) + 1
@@ -250,14 +259,12 @@ class Annotations:
         poses = sensor_from_ego @ self.ego_from_box[rows]
         boxes = empty_boxes(len(rows))
         boxes["track_id"] = self.track_ids[rows]
-        boxes["category"] = [self.categories[r] for r in rows]
+        boxes["category"] = self.categories[rows]
         boxes["x"], boxes["y"], boxes["z"] = poses[:, 0, 3], poses[:, 1, 3], poses[:, 2, 3]
         boxes["length"], boxes["width"], boxes["height"] = self.sizes[rows].T
         boxes["yaw"] = np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
         boxes["speed_mps"] = self.speeds[rows]
-        boxes["moving"] = [
-            is_moving(c, float(v)) for c, v in zip(boxes["category"], self.speeds[rows], strict=True)
-        ]
+        boxes["moving"] = self.moving[rows]
         return boxes
 
 
@@ -377,7 +384,11 @@ class Av2Log(LogSource):
     def pose_at(self, t_ns: int) -> tuple[np.ndarray, str] | str:
         """The log's ``city_SE3_egovehicle`` at ``t_ns`` and whether it is ``exact`` or ``interpolated``
         (or why there is none)."""
-        return PoseTable(self.path / POSES).at(t_ns)
+        return self._pose_table.at(t_ns)
+
+    @functools.cached_property
+    def _pose_table(self) -> PoseTable:
+        return PoseTable(self.path / POSES)
 
     def sweep_times(self, annotations: Annotations | None) -> list[int]:
         """The sweep files' times plus the labelled times between the first and last file (missing sweeps)."""

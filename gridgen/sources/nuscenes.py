@@ -43,14 +43,14 @@ import numpy as np
 
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame, empty_boxes, is_moving
+from gridgen.geometry import quaternion_to_matrix, slerp, transform_matrix
 from gridgen.sources import register_source
 from gridgen.sources.base import FrameErrorHandler, LogSource, raise_error
-from gridgen.sources.points import check_regular_file, finite_points
+from gridgen.sources.points import finite_points, read_float32_records
 from gridgen.sources.waymo_geometry import track_id
 
 LIDAR_CHANNEL = "LIDAR_TOP"
 POINT_FLOATS = 5  # x, y, z, intensity, ring
-POINT_BYTES = 4 * POINT_FLOATS
 TABLES = (
     "scene",
     "sample",
@@ -97,54 +97,19 @@ def category_of(name: str) -> bytes:
     return b"unknown"
 
 
-def quaternion_matrix(q: object) -> np.ndarray:
-    """The 3×3 rotation of a quaternion (w, x, y, z), normalised first (as pyquaternion does)."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(np.asarray(q, dtype=np.float64))
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+def xyzw(q: object) -> np.ndarray:
+    """A nuScenes quaternion (w, x, y, z) in ``gridgen.geometry``'s order (x, y, z, w)."""
+    return np.asarray(q, dtype=np.float64).reshape(4)[[1, 2, 3, 0]]
 
 
 def transform(translation: object, rotation: object) -> np.ndarray:
     """4×4 transform of a nuScenes record's ``translation`` (x, y, z) and ``rotation`` (w, x, y, z)."""
-    out = np.eye(4)
-    out[:3, :3] = quaternion_matrix(rotation)
-    out[:3, 3] = np.asarray(translation, dtype=np.float64)
-    return out
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, amount: float) -> np.ndarray:
-    """Spherical interpolation of quaternions (w, x, y, z) along the shorter arc, ``amount`` in [0, 1]."""
-    q0 = q0 / np.linalg.norm(q0)
-    q1 = q1 / np.linalg.norm(q1)
-    dot = float(np.dot(q0, q1))
-    if dot < 0.0:
-        q0, dot = -q0, -dot
-    if dot > 0.9995:  # nearly parallel: linear interpolation, normalised
-        out = q0 + amount * (q1 - q0)
-        return out / np.linalg.norm(out)
-    theta = math.acos(min(dot, 1.0))
-    return (math.sin((1.0 - amount) * theta) * q0 + math.sin(amount * theta) * q1) / math.sin(theta)
+    return transform_matrix(np.asarray(translation, dtype=np.float64), xyzw(rotation))
 
 
 def read_lidar_bin(path: Path, index: int) -> np.ndarray:
     """The finite points of one ``.pcd.bin`` sweep, (N, 4) float32 x, y, z, intensity in the forward frame."""
-    try:
-        check_regular_file(path, index)
-        size = path.stat().st_size
-        if size % POINT_BYTES:
-            raise FrameError(
-                path,
-                f"size {size} bytes is not a multiple of {POINT_BYTES} (5 float32 a point: truncated sweep?)",
-                frame=index,
-            )
-        raw = np.fromfile(path, dtype="<f4").reshape(-1, POINT_FLOATS)
-    except OSError as exc:
-        raise FrameError(path, f"cannot read sweep: {exc.strerror or exc}", frame=index) from None
+    raw = read_float32_records(path, index, POINT_FLOATS)
     points = np.empty((len(raw), 4), dtype=np.float32)
     points[:, 0], points[:, 1], points[:, 2], points[:, 3] = raw[:, 1], -raw[:, 0], raw[:, 2], raw[:, 3]
     return finite_points(points, path, index)
@@ -159,7 +124,7 @@ class Annotation:
     category: bytes
     translation: np.ndarray
     size: np.ndarray  # width, length, height
-    rotation: np.ndarray  # w, x, y, z
+    rotation: np.ndarray  # x, y, z, w (gridgen.geometry's order)
     velocity: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
 
 
@@ -241,7 +206,7 @@ class TableIndex:
                     category=category_of(instance_category.get(r["instance_token"], "")),
                     translation=np.asarray(r["translation"], dtype=np.float64).reshape(3),
                     size=np.asarray(r["size"], dtype=np.float64).reshape(3),
-                    rotation=np.asarray(r["rotation"], dtype=np.float64).reshape(4),
+                    rotation=xyzw(r["rotation"]),
                 )
                 links[ann.token] = (r["sample_token"], r["prev"], r["next"])
             except (KeyError, TypeError, ValueError) as exc:
@@ -357,7 +322,7 @@ def boxes_in_sensor(world: list, sensor_pose: np.ndarray) -> np.ndarray:
     inverse = np.linalg.inv(sensor_pose)
     rot, shift = inverse[:3, :3], inverse[:3, 3]
     centres = np.array([c for _, c, _, _ in world]) @ rot.T + shift
-    headings = np.array([quaternion_matrix(q)[:, 0] for _, _, q, _ in world]) @ rot.T
+    headings = np.array([quaternion_to_matrix(q)[:, 0] for _, _, q, _ in world]) @ rot.T
     velocity = np.array([v for _, _, _, v in world])
     speed = np.nan_to_num(np.hypot(velocity[:, 0], velocity[:, 1]), nan=0.0)
     sizes = np.array([a.size for a, _, _, _ in world])
@@ -605,4 +570,4 @@ def _version_dirs(root: Path) -> list[Path]:
     return sorted(out)
 
 
-__all__ = ["NuScenesSource", "TableIndex", "category_of", "every_second", "quaternion_matrix", "slerp"]
+__all__ = ["NuScenesSource", "TableIndex", "category_of", "every_second", "xyzw"]

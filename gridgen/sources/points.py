@@ -58,16 +58,19 @@ def check_regular_file(path: Path | str, index: int | None = None) -> None:
 
 def read_velodyne_bin(path: Path | str, index: int = 0) -> np.ndarray:
     """The finite points of one KITTI ``.bin`` sweep as (N, 4) float32; a bad sweep raises FrameError."""
+    return finite_points(read_float32_records(path, index, KITTI_POINT_BYTES // 4), path, index)
+
+
+def read_float32_records(path: Path | str, index: int, floats: int) -> np.ndarray:
+    """A sweep file of little-endian float32 records of ``floats`` values a point (KITTI ``.bin``, nuScenes
+    ``.pcd.bin``) as an (N, floats) array; a missing, special or cut file raises FrameError."""
     try:
         check_regular_file(path, index)
         size = Path(path).stat().st_size
-        if size % KITTI_POINT_BYTES:
+        if size % (4 * floats):
             raise FrameError(
-                path,
-                f"size {size} bytes is not a multiple of {KITTI_POINT_BYTES} (truncated sweep?)",
-                frame=index,
+                path, f"size {size} bytes is not a multiple of {4 * floats} (truncated sweep?)", frame=index
             )
-        points = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+        return np.fromfile(path, dtype="<f4").reshape(-1, floats)
     except OSError as exc:
         raise FrameError(path, f"cannot read sweep: {exc.strerror or exc}", frame=index) from None
-    return finite_points(points, path, index)

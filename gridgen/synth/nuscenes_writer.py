@@ -31,7 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from gridgen.synth.drive import SimFrame, progress_hook, simulate_drive
+from gridgen.geometry import matrix_to_quaternion
+from gridgen.synth.drive import SimFrame, simulated_drives
 
 VERSION = "v1.0-mini"
 KEYFRAME_EVERY = 10
@@ -93,23 +94,10 @@ def token(*parts: object) -> str:
 
 
 def quaternion(rotation: np.ndarray) -> list[float]:
-    """The unit quaternion (w, x, y, z) of a 3×3 rotation, w ≥ 0."""
-    m = rotation
-    trace = m[0, 0] + m[1, 1] + m[2, 2]
-    if trace > 0:
-        s = 2.0 * np.sqrt(trace + 1.0)
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    q = np.asarray(q) / np.linalg.norm(q)
-    return [float(v) for v in (q if q[0] >= 0 else -q)]
+    """The unit quaternion (w, x, y, z) of a 3×3 rotation, w ≥ 0: nuScenes' order of
+    ``gridgen.geometry.matrix_to_quaternion``."""
+    x, y, z, w = matrix_to_quaternion(rotation)
+    return [float(w), float(x), float(y), float(z)]
 
 
 def lidar_top_points(points: np.ndarray) -> np.ndarray:
@@ -197,11 +185,8 @@ class NuScenesWriter:
         for folder in ("samples", "sweeps"):
             (self.root / folder / "LIDAR_TOP").mkdir(parents=True, exist_ok=True)
 
-    def add_scene(
-        self, frames: Iterable[SimFrame], number: int, keyframe_every: int = KEYFRAME_EVERY, hook: Any = None
-    ) -> str:
+    def add_scene(self, frames: Iterable[SimFrame], number: int, keyframe_every: int = KEYFRAME_EVERY) -> str:
         """Write one drive's sweeps as scene ``synth-<number>``; its tables are kept for ``close``."""
-        hook = progress_hook(hook)
         name = f"synth-{number:04d}"
         scene, log = token(self.seed, "scene", name), token(self.seed, "log", name)
         records: list[dict] = []
@@ -251,7 +236,6 @@ class NuScenesWriter:
                     "filename": filename,
                 }
             )
-            hook(1)
         if not records:
             raise ValueError(f"scene {name}: no frames")
         self._link(records, samples)
@@ -393,9 +377,7 @@ def synthesize_nuscenes(
 
     ``progress`` and ``world`` as for ``synthesize_kitti``.
     """
-    if drives < 1 or frames < 1:
-        raise ValueError(f"drives and frames must be >= 1, got drives={drives}, frames={frames}")
     writer = NuScenesWriter(out_dir, seed=seed)
-    for d in range(drives):
-        writer.add_scene(simulate_drive(seed, frames, drive=d, world=world), d + 1, hook=progress)
+    for d, sweeps in simulated_drives(seed, drives, frames, world, progress):
+        writer.add_scene(sweeps, d + 1)
     return [writer.close()]
