@@ -128,7 +128,8 @@ def _key_values(values: list[str] | None, option: str, form: str) -> list[tuple[
     return pairs
 
 
-def _parse_sets(values: list[str] | None) -> dict[str, str]:
+def parse_sets(values: list[str] | None) -> dict[str, str]:
+    """``--set section.field=value`` options as a dict."""
     return dict(_key_values(values, "--set", "section.field=value"))
 
 
@@ -144,21 +145,15 @@ def _pose_mode(poses: Enum) -> str:
 
 def refuse_unused_icp_sets(poses: str, sets: dict[str, str]) -> None:
     """A usage error for a ``--set icp.*`` the pose mode does not use (kiss-icp uses only the range crop)."""
-    from gridgen.sources.base import KISS_ICP_SETTINGS
+    from gridgen.sources.base import refuse_unused_icp
 
-    keys = [key for key in sets if key.startswith("icp.")]
-    if keys and poses not in ("icp", "kiss-icp"):
-        raise UsageError("--set icp.*: ICP settings are only used with --poses icp or --poses kiss-icp")
-    unused = [key for key in keys if poses == "kiss-icp" and key[len("icp.") :] not in KISS_ICP_SETTINGS]
-    if unused:
-        raise UsageError(
-            f"--set {unused[0]}: not used by --poses kiss-icp (it takes {', '.join(KISS_ICP_SETTINGS)})"
-        )
+    keys = [key.removeprefix("icp.") for key in sets if key.startswith("icp.")]
+    refuse_unused_icp(poses, keys, "--set icp.*: ICP settings", "--set icp.")
 
 
 def grid_config(config_file: Path | None, sets: list[str] | None, preset: str | None = None) -> GridConfig:
     """The grid configuration of the options; a ConfigError (a usage error) names the bad value."""
-    return load_config(config_file, _parse_sets(sets), preset=preset)
+    return load_config(config_file, parse_sets(sets), preset=preset)
 
 
 PosesOpt = Annotated[
@@ -360,7 +355,7 @@ def convert(
         if address and executor is not Executor.ray:
             raise UsageError("--address is only used with --executor ray")
         posing = pose_options(poses, nominal_rate)
-        refuse_unused_icp_sets(str(posing["poses"]), _parse_sets(sets))
+        refuse_unused_icp_sets(str(posing["poses"]), parse_sets(sets))
         source = SourceOptions(
             **posing,
             pointcloud_topic=topic,

@@ -13,7 +13,7 @@ import os
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from multiprocessing import get_all_start_methods, get_context
 from pathlib import Path
 
@@ -22,8 +22,7 @@ import numpy as np
 from gridgen.config import GridConfig
 from gridgen.errors import FrameError, GridgenError, ReaderError, ShardError, UsageError
 from gridgen.frame import Frame
-from gridgen.icp import mode_settings, posed_frames
-from gridgen.kiss_odometry import require_kiss_icp
+from gridgen.icp import estimated_pose_settings, posed_frames
 from gridgen.shards import (
     SHARD_BOX_DTYPE,
     Shard,
@@ -62,13 +61,10 @@ class ConvertOptions:
             raise UsageError(f"executor must be one of {EXECUTORS}, got {self.executor!r}")
         if self.workers < 1:
             raise UsageError("workers must be >= 1")
-        if self.source.poses == "kiss-icp":
-            require_kiss_icp()  # a usage error up front, not one failure per log
-        if self.uses_icp:  # one set of ICP settings: the configuration's [icp], then --icp pairs over it
-            config = self.config.with_icp(self.source.icp)
-            config = replace(config, icp=mode_settings(config.icp, self.source.poses))
+        if self.uses_icp:
+            config, source = estimated_pose_settings(self.config, self.source)
             object.__setattr__(self, "config", config)
-            object.__setattr__(self, "source", replace(self.source, icp=config.icp.changes()))
+            object.__setattr__(self, "source", source)
 
     @property
     def uses_icp(self) -> bool:

@@ -1,4 +1,5 @@
-"""Rigid-body geometry shared by readers and writers: quaternions (x, y, z, w), slerp, 4×4 transforms."""
+"""Rigid-body geometry shared by readers and writers: quaternions (x, y, z, w), slerp, 4×4 transforms,
+the range crop around a sensor."""
 
 from __future__ import annotations
 
@@ -73,3 +74,9 @@ def invert(transform: np.ndarray) -> np.ndarray:
     out[:3, :3] = r.T
     out[:3, 3] = -r.T @ transform[:3, 3]
     return out
+
+
+def crop_range(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
+    """Points whose distance from the sensor is within [min_range, max_range]."""
+    r2 = np.einsum("ij,ij->i", points, points)
+    return points[(r2 >= min_range * min_range) & (r2 <= max_range * max_range)]

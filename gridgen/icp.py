@@ -19,7 +19,8 @@ import numpy as np
 from gridgen.config import GridConfig, IcpSettings
 from gridgen.errors import FrameError, FrameErrorHandler, raise_error
 from gridgen.frame import Frame
-from gridgen.sources.base import ESTIMATED_POSES, LogSource
+from gridgen.geometry import crop_range
+from gridgen.sources.base import ESTIMATED_POSES, KISS_ICP_SETTINGS, LogSource, SourceOptions
 
 _KEY_OFFSET = 1 << 20  # cell indices in [-2^20, 2^20) pack into one int64
 _KEY_BASE = 1 << 21
@@ -84,12 +85,6 @@ def _estimate(frames: Iterable[Frame], settings: IcpSettings, on_error: FrameErr
 def too_sparse(points: np.ndarray, settings: IcpSettings) -> bool:
     """Whether a reference sweep has too few registration targets (after downsampling) to ever match."""
     return len(voxel_downsample(points, settings.voxel_m / 2)) < settings.min_correspondences
-
-
-def crop_range(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
-    """Points whose distance from the sensor is within [min_range, max_range]."""
-    r2 = np.einsum("ij,ij->i", points, points)
-    return points[(r2 >= min_range * min_range) & (r2 <= max_range * max_range)]
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -381,7 +376,18 @@ def mode_settings(settings: IcpSettings, poses: str) -> IcpSettings:
     """The settings pose mode ``poses`` uses: all of them for ``icp``, the range crop for ``kiss-icp``
     (the rest at their defaults), so that a shard records and digests only what shaped its poses."""
     if poses == "kiss-icp":
-        from gridgen.kiss_odometry import kiss_settings
-
-        return kiss_settings(settings)
+        return IcpSettings(**{key: getattr(settings, key) for key in KISS_ICP_SETTINGS})
     return settings
+
+
+def estimated_pose_settings(config: GridConfig, source: SourceOptions) -> tuple[GridConfig, SourceOptions]:
+    """The grid configuration and reader options of a command whose poses are estimated, with one set of ICP
+    settings (the configuration's ``[icp]``, then ``source.icp`` over it, cut to what the pose mode uses) in
+    both; ``--poses kiss-icp`` without its library is refused here, up front (not once per log)."""
+    if source.poses == "kiss-icp":
+        from gridgen.kiss_odometry import require_kiss_icp
+
+        require_kiss_icp()
+    config = config.with_icp(source.icp)
+    config = dataclasses.replace(config, icp=mode_settings(config.icp, source.poses))
+    return config, dataclasses.replace(source, icp=config.icp.changes())

@@ -21,7 +21,7 @@ import numpy as np
 from gridgen.config import IcpSettings
 from gridgen.errors import FrameError, FrameErrorHandler, UsageError, raise_error
 from gridgen.frame import Frame
-from gridgen.sources.base import KISS_ICP_SETTINGS
+from gridgen.geometry import crop_range
 
 INSTALL_HINT = "--poses kiss-icp needs the kiss-icp extra: pip install 'gridgen[kiss-icp]'"
 MIN_POINTS = 50  # a sweep with fewer points in range gives KISS nothing to register
@@ -40,12 +40,6 @@ def require_kiss_icp() -> None:
     """Raise a one-line UsageError naming the extra when kiss_icp cannot be imported."""
     if not have_kiss_icp():
         raise UsageError(INSTALL_HINT)
-
-
-def kiss_settings(settings: IcpSettings) -> IcpSettings:
-    """The ``[icp]`` settings KISS-ICP uses (the range crop), the others at their defaults: what a
-    shard made with ``--poses kiss-icp`` records and its digest covers."""
-    return IcpSettings(**{key: getattr(settings, key) for key in KISS_ICP_SETTINGS})
 
 
 def kiss_config(settings: IcpSettings) -> Any:
@@ -81,7 +75,9 @@ def _estimate(frames: Iterable[Frame], config: Any, on_error: FrameErrorHandler)
     no_times = np.empty(0)
     world_from_first: np.ndarray | None = None
     for frame in frames:
-        points = _in_range(frame.points, config.data.min_range, config.data.max_range)
+        points = crop_range(
+            frame.points[:, :3].astype(np.float64), config.data.min_range, config.data.max_range
+        )  # the readers' points are finite
         if len(points) < MIN_POINTS:
             on_error(
                 FrameError(
@@ -97,11 +93,3 @@ def _estimate(frames: Iterable[Frame], config: Any, on_error: FrameErrorHandler)
         if world_from_first is None:  # KISS starts at the identity; make it exact whatever its version
             world_from_first = np.linalg.inv(pose)
         yield dataclasses.replace(frame, sensor_pose=world_from_first @ pose)
-
-
-def _in_range(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
-    """The finite x, y, z (float64, contiguous) within [min_range, max_range] of the sensor."""
-    xyz = np.asarray(points[:, :3], dtype=np.float64)
-    r2 = np.einsum("ij,ij->i", xyz, xyz)
-    keep = np.isfinite(r2) & (r2 >= min_range * min_range) & (r2 <= max_range * max_range)
-    return np.ascontiguousarray(xyz[keep])

@@ -27,7 +27,7 @@ import os
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -85,13 +85,11 @@ class StreamOptions:
         if self.out is None and not self.serve:
             raise UsageError("nothing to publish to: give --out FILE.mcap and/or --serve")
         if self.source.poses in ESTIMATED_POSES:  # the grid configuration's [icp], as convert uses it
-            from gridgen.icp import mode_settings
-            from gridgen.kiss_odometry import require_kiss_icp
+            from gridgen.icp import estimated_pose_settings
 
-            if self.source.poses == "kiss-icp":
-                require_kiss_icp()
-            used = mode_settings(self.grid.icp, self.source.poses)
-            object.__setattr__(self, "source", replace(self.source, icp=used.changes()))
+            grid, source = estimated_pose_settings(self.grid, self.source)
+            object.__setattr__(self, "grid", grid)
+            object.__setattr__(self, "source", source)
 
 
 @dataclass

@@ -20,7 +20,9 @@ from gridgen.cli import (
     PresetOpt,
     SetOpt,
     grid_config,
+    parse_sets,
     pose_options,
+    refuse_unused_icp_sets,
 )
 from gridgen.errors import GridgenError, one_line_errors
 
@@ -98,6 +100,8 @@ def stream(
         from pipelines.stream import StreamOptions, keep_up_hint
         from pipelines.stream import stream as run_stream
 
+        posing = pose_options(poses, nominal_rate)
+        refuse_unused_icp_sets(str(posing["poses"]), parse_sets(sets))
         options = StreamOptions(
             rate=rate,
             horizon=horizon,
@@ -109,7 +113,7 @@ def stream(
             compile=compile,
             precision=precision,
             grid=grid_config(config_file, sets, preset),
-            source=SourceOptions(**pose_options(poses, nominal_rate)),
+            source=SourceOptions(**posing),
         )
         bars: list = []
 

@@ -163,6 +163,10 @@ def test_cli_refuses_icp_settings_kiss_icp_does_not_use(poseless, tmp_path) -> N
         assert message in output and len(output.strip().splitlines()) == 1, output
     assert not (tmp_path / "out").exists()
     assert "kiss-icp" in run("convert", "--help").output
+    # gridgen stream takes --set too, and refuses the same setting before it starts
+    stream = run("stream", poseless, "--checkpoint", "pretrained", "--out", tmp_path / "s.mcap",
+                 "--poses", "kiss-icp", "--set", "icp.stages=2:10", code=2).output  # fmt: skip
+    assert "--set icp.stages: not used by --poses kiss-icp" in stream and not (tmp_path / "s.mcap").exists()
 
 
 def test_export_reopens_the_log_with_kiss_icp_poses(poseless, tmp_path) -> None:

@@ -5,6 +5,7 @@ checked against ``velodyne_decoder`` called directly, the simulated returns, and
 from __future__ import annotations
 
 import dataclasses
+import json
 import struct
 import sys
 from collections.abc import Sequence
@@ -184,6 +185,38 @@ def test_packets_lost_mid_sweep_lose_that_sweep_alone(hdl32, tmp_path) -> None:
     assert [e.frame for e in errors] == [2, 2]  # the part before the gap, and the part after it
     assert "packets missing: a 0.023 s gap in the packets in this sweep" in str(errors[0])
     assert "starts mid-revolution after a 0.023 s gap in the packets" in str(errors[1])
+
+
+def test_a_data_packet_cut_inside_the_capture_loses_its_sweep(hdl32, tmp_path) -> None:
+    """A packet captured short mid-capture (a snap length) leaves a hole in its revolution: that sweep goes,
+    however whole the revolution's packet times look."""
+    path = write(tmp_path / "c.pcap", hdl32[:4])
+    records = split_records(path.read_bytes())
+    k = 2 * 181 + 90  # a packet in the middle of sweep 2, captured with 600 of its 1248 frame bytes
+    header = bytearray(records[k][:16])
+    struct.pack_into("<I", header, 8, 600)
+    records[k] = bytes(header) + records[k][16 : 16 + 600]
+    path.write_bytes(pcap_header() + b"".join(records))
+    frames, errors = read(path)
+    assert [f.index for f in frames] == [0, 1, 3]
+    (error,) = errors
+    assert error.frame == 2 and "a data packet is cut" in str(error) and "lost its points" in str(error)
+
+
+def test_a_velodyne_capture_beside_ouster_metadata_is_read_as_velodyne(hdl32, tmp_path) -> None:
+    """Other traffic before the first data packets and an Ouster JSON in the folder: one rule says which
+    reader a pcap belongs to, so velodyne-pcap reads it and the ouster reader leaves it alone."""
+    from gridgen.sources.ouster import OusterSource
+    from gridgen.sources.velodyne_pcap import VelodynePcapSource
+
+    path = write(tmp_path / "roof_velodyne.pcap", hdl32[:2])
+    other = split_records(foreign_pcap(tmp_path / "other.pcap").read_bytes())[:40]
+    (tmp_path / "other.pcap").unlink()
+    path.write_bytes(pcap_header() + b"".join(other) + b"".join(split_records(path.read_bytes())))
+    (tmp_path / "front_ouster.json").write_text(json.dumps({"beam_altitude_angles": [0.0] * 16}))
+    assert VelodynePcapSource.claims(path) and not OusterSource.claims(path)
+    (log,) = find_logs([tmp_path], SourceOptions(poses="identity"))
+    assert isinstance(log, VelodynePcapSource)
 
 
 def split_records(raw: bytes) -> list[bytes]:

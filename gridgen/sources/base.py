@@ -115,19 +115,25 @@ class SourceOptions:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "poses", OLD_POSE_NAMES.get(self.poses, self.poses))
-        if self.icp and self.poses not in ESTIMATED_POSES:
-            raise UsageError("--icp settings are only used with --poses icp or --poses kiss-icp")
-        unused = [key for key, _ in self.icp if self.poses == "kiss-icp" and key not in KISS_ICP_SETTINGS]
-        if unused:
-            raise UsageError(
-                f"--icp {unused[0]}: not used by --poses kiss-icp (it takes {', '.join(KISS_ICP_SETTINGS)})"
-            )
+        refuse_unused_icp(self.poses, [key for key, _ in self.icp], "--icp settings", "--icp ")
         if self.poses not in POSE_MODES:
             raise UsageError(f"poses must be one of {POSE_MODES}, got {self.poses!r}")
         if self.returns not in ("first", "both"):
             raise UsageError(f"returns must be 'first' or 'both', got {self.returns!r}")
         if not 0 < self.nominal_rate_hz < math.inf:
             raise UsageError(f"--nominal-rate must be a rate in Hz > 0, got {self.nominal_rate_hz}")
+
+
+def refuse_unused_icp(poses: str, keys: list[str], what: str, flag: str) -> None:
+    """A usage error for ICP settings (``keys``, given as ``flag + key``, ``what`` naming them) that pose
+    mode ``poses`` does not use: any, when it estimates no poses; all but the range crop for kiss-icp."""
+    if keys and poses not in ESTIMATED_POSES:
+        raise UsageError(f"{what} are only used with --poses icp or --poses kiss-icp")
+    unused = [key for key in keys if poses == "kiss-icp" and key not in KISS_ICP_SETTINGS]
+    if unused:
+        raise UsageError(
+            f"{flag}{unused[0]}: not used by --poses kiss-icp (it takes {', '.join(KISS_ICP_SETTINGS)})"
+        )
 
 
 OPTION_FLAGS = {

@@ -24,6 +24,7 @@ are taken through its error handler and its console log is kept to errors, so ev
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 from collections import Counter
@@ -38,20 +39,30 @@ import numpy as np
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
 from gridgen.sources import register_source
-from gridgen.sources.base import FrameErrorHandler, LogSource, SourceOptions, identity_with_file, raise_error
+from gridgen.sources.base import (
+    FrameErrorHandler,
+    LogSource,
+    SourceOptions,
+    identity_with_file,
+    raise_error,
+)
 from gridgen.sources.kitti_text import read_pose_file
 from gridgen.sources.pcap import Truncated, read_capture
+from gridgen.sources.velodyne_pcap import DATA_BYTES as VELODYNE_DATA_BYTES
+from gridgen.sources.velodyne_pcap import probe as probe_velodyne
 
 OUSTER_HINT = (
     "reading Ouster captures needs ouster-sdk: pip install --no-deps 'ouster-sdk==1.0.1' more-itertools "
     "(--no-deps: its rosbags pin conflicts with gridgen's; numpy and rosbags come with gridgen)"
 )
-POSE_HINT = "pass --pose-file (KITTI format, one line per scan), or --poses icp or --poses identity"
+POSE_HINT = (
+    "pass --pose-file (KITTI format, one line per scan), or --poses icp or --poses identity "
+    "(or --poses kiss-icp, with the kiss-icp extra)"
+)
 SUFFIXES = (".pcap", ".osf")
 OSF_MAGIC = b"OSF$"
-VELODYNE_PORTS = (2368, 8308)
-VELODYNE_PAYLOADS = (1206, 512)
 MAX_METADATA_BYTES = 16 << 20
+UDP_FRAME_BYTES = 16 + 42  # a pcap record header and the Ethernet, IPv4 and UDP headers of a datagram
 COLUMN_SPACING_TOLERANCE = 0.1  # the capture's column spacing within 10 % of what the metadata's mode says
 
 _SDK: SimpleNamespace | None = None
@@ -91,14 +102,8 @@ class PcapSummary:
         return ", ".join(f"{size}-byte datagrams ×{n} to port {port}" for (port, size), n in common)
 
     def looks_like_velodyne(self) -> bool:
-        """Whether most datagrams are Velodyne data/position packets (1206/512 bytes to 2368/8308)."""
-        total = sum(self.datagrams.values())
-        velodyne = sum(
-            n
-            for (port, size), n in self.datagrams.items()
-            if port in VELODYNE_PORTS and size in VELODYNE_PAYLOADS
-        )
-        return total > 0 and velodyne * 2 > total
+        """Whether Velodyne data packets are among the datagrams (``velodyne_pcap.probe``'s rule)."""
+        return any(size == VELODYNE_DATA_BYTES for _, size in self.datagrams)
 
 
 def scan_pcap(path: Path, limit: int | None = None) -> PcapSummary:
@@ -183,12 +188,11 @@ class OusterSource(LogSource):
         suffix = path.suffix.lower()
         if suffix == ".osf":
             return _is_osf(path)
-        if suffix != ".pcap" or find_metadata(path) is None:
-            return False
-        try:
-            return not scan_pcap(path, limit=64).looks_like_velodyne()
-        except (OSError, ValueError):
-            return True  # an unreadable pcap with Ouster metadata beside it fails when opened, naming it
+        # what velodyne-pcap claims is never Ouster (one rule for both readers); an unreadable pcap with
+        # Ouster metadata beside it is claimed, and fails when opened, naming it
+        return (
+            suffix == ".pcap" and find_metadata(path) is not None and probe_velodyne(path).kind != "velodyne"
+        )
 
     @classmethod
     def claims(cls, path: Path) -> bool:
@@ -216,11 +220,7 @@ class OusterSource(LogSource):
                     "no Ouster metadata JSON beside this pcap (looked for "
                     f"{path.with_suffix('.json').name} and the Ouster .json files of its folder)"
                 )
-            try:
-                velodyne = scan_pcap(path, limit=64).looks_like_velodyne()
-            except (OSError, ValueError):
-                return None
-            if velodyne:
+            if probe_velodyne(path).kind == "velodyne":
                 return (
                     "this pcap holds Velodyne packets (1206-byte datagrams to port 2368): "
                     "read it as velodyne-pcap"
@@ -236,7 +236,7 @@ class OusterSource(LogSource):
         """Whether this capture is an OSF file (else a pcap)."""
         return self.path.suffix.lower() == ".osf"
 
-    @property
+    @functools.cached_property
     def metadata_path(self) -> Path | None:
         """The pcap's metadata JSON (None for an OSF file)."""
         return None if self.is_osf else find_metadata(self.path)
@@ -252,10 +252,9 @@ class OusterSource(LogSource):
     def __len__(self) -> int:
         if self.is_osf:
             return max(self._open_osf()[0].frames_num[0], 0)
-        info, summary = self._checked_pcap()
-        sdk = ouster_sdk(self.path)
-        size = sdk.core.PacketFormat.from_info(info).lidar_packet_size
-        packets = sum(n for (_, s), n in summary.datagrams.items() if s == size)
+        info = self._sensor_info()  # an upper bound from the file's size: no walk over the capture here
+        size = ouster_sdk(self.path).core.PacketFormat.from_info(info).lidar_packet_size
+        packets = self.path.stat().st_size // (size + UDP_FRAME_BYTES)
         per_scan = max(info.format.columns_per_frame // info.format.columns_per_packet, 1)
         return -(-packets // per_scan) + 1  # an upper bound: a scan cut at either end counts too
 
@@ -290,7 +289,9 @@ class OusterSource(LogSource):
         size = ouster_sdk(self.path).core.PacketFormat.from_info(info).lidar_packet_size
         if not any(s == size for (_, s) in summary.datagrams):
             velodyne = (
-                " (a Velodyne capture: read it as velodyne-pcap)" if summary.looks_like_velodyne() else ""
+                " (a Velodyne capture: read it as velodyne-pcap)"
+                if probe_velodyne(self.path).kind == "velodyne"
+                else ""
             )
             raise ReaderError(
                 self.path,

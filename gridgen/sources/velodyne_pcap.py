@@ -20,6 +20,7 @@ last packet. A capture records no poses: ``--poses auto`` takes them from ``--po
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from collections.abc import Iterator
@@ -79,7 +80,21 @@ class Probe:
 
 
 def probe(path: Path) -> Probe:
-    """Recognise a Velodyne capture from its first ``PROBE_RECORDS`` records (cheap: the file's start)."""
+    """Recognise a Velodyne capture from its first ``PROBE_RECORDS`` records (cheap: the file's start),
+    once per file version: finding, claiming and opening a log all ask."""
+    try:
+        st = Path(path).stat()
+    except OSError:
+        return _probe(Path(path))
+    return _probe_version(str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=256)
+def _probe_version(path: str, size: int, mtime_ns: int) -> Probe:
+    return _probe(Path(path))
+
+
+def _probe(path: Path) -> Probe:
     try:
         items = list(read_capture(path, limit=PROBE_RECORDS))
     except (OSError, ValueError) as exc:
@@ -154,6 +169,7 @@ class _Scan:
     after: str  # why the stream was discontinuous just before it ("" if it was not)
     split: bool = False  # the revolution's first part, before that discontinuity, was reported lost
     packets: int = 0
+    cut: str = ""  # a data packet of it was cut short in the capture (its points are lost)
 
 
 class _Revolutions:
@@ -327,6 +343,8 @@ class VelodynePcapSource(LogSource):
             if item.cut:
                 damage = f"a data packet is cut ({len(item.payload)} of its {DATA_BYTES} bytes captured)"
                 continue
+            if damage and scan is not None:  # a cut packet inside the capture: this sweep lost its points
+                scan.cut = damage
             damage = ""
             reference_us = item.host_ns // 1000 + offset
             t_us = device_time_us(_usec_past_hour(item.payload), reference_us)
@@ -418,6 +436,8 @@ class VelodynePcapSource(LogSource):
         index, lost = revolutions.number(scan)
         self._report_lost(lost, scan, on_error)
         try:
+            if scan.cut:
+                raise FrameError(self.path, f"{scan.cut}: the sweep lost its points", frame=index)
             if not revolutions.complete(scan):
                 if scan.leading:
                     return  # the capture started mid-revolution: not a sweep
