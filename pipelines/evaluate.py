@@ -584,8 +584,9 @@ def overlap_note(rows: Sequence[dict[str, Any]]) -> str:
             f"**Overlapping windows**: {windows[1]} windows, one every "
             f"{'frame' if windows[2] == 1 else f'{windows[2]} frames'}, share frames "
             f"with up to {overlap.lag} neighbours, so only {overlap.blocks()} count as separate; the "
-            "intervals allow for it (the covariances of windows that share frames added to the variance, a "
-            "Student t with that many windows less one).\n\n"
+            "per-window intervals (IS, MSE and their paired differences) allow for it (the covariances of "
+            "windows that share frames added to the variance, a Student t with that many windows less "
+            "one); MOBBM pools box ratios across windows and does not.\n\n"
         )
     return "".join(lines)
 

@@ -53,6 +53,7 @@ Confidence intervals
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -454,10 +455,23 @@ class Overlap:
         """The overlap of windows of ``window`` frames starting every ``stride`` frames of each log."""
         return cls(max(0, math.ceil(window / stride) - 1), tuple(logs))
 
-    def blocks(self) -> int:
-        """How many windows are far enough apart to count as separate (one in every lag + 1 of each log)."""
-        sizes = {g: self.groups.count(g) for g in dict.fromkeys(self.groups)}
-        return sum(math.ceil(size / (self.lag + 1)) for size in sizes.values())
+    def blocks(self, scored: np.ndarray | None = None) -> int:
+        """How many windows are far enough apart to count as separate (one in every lag + 1 of each log),
+        of those ``scored`` (a mask over the windows; all when None)."""
+        groups = self._codes if scored is None else self._codes[scored]
+        sizes = np.bincount(groups, minlength=1)
+        return int(np.ceil(sizes / (self.lag + 1)).sum())
+
+    @functools.cached_property
+    def _codes(self) -> np.ndarray:
+        """Each window's log as an integer code."""
+        return np.unique(np.asarray(self.groups), return_inverse=True)[1].ravel()
+
+    @functools.cached_property
+    def same_log(self) -> list[np.ndarray]:
+        """For each lag 1 … ``lag``: whether window i and window i + lag are of one log."""
+        codes = self._codes
+        return [codes[lag:] == codes[:-lag] for lag in range(1, min(self.lag, codes.size - 1) + 1)]
 
 
 def dependent_half_width(v: np.ndarray, finite: np.ndarray, mean: float, overlap: Overlap) -> float:
@@ -473,15 +487,13 @@ def dependent_half_width(v: np.ndarray, finite: np.ndarray, mean: float, overlap
     if len(overlap.groups) != v.size:
         raise ValueError(f"{len(overlap.groups)} window logs for {v.size} values")
     d = np.where(finite, v - mean, 0.0)
-    groups = np.asarray(overlap.groups)
     n = int(finite.sum())
     independent = float(d @ d)
     total = independent
-    for lag in range(1, min(overlap.lag, v.size - 1) + 1):
-        same = groups[lag:] == groups[:-lag]
+    for lag, same in enumerate(overlap.same_log, start=1):
         total += 2.0 * float((d[lag:] * d[:-lag])[same].sum())
     variance = max(total / max(n - 2 * overlap.lag - 1, 1), independent / (n - 1)) / n
-    dof = max(overlap.blocks() - 1, 1)
+    dof = max(overlap.blocks(finite) - 1, 1)  # windows without a value count for nothing
     return student_t_quantile(0.975, dof) * math.sqrt(variance)
 
 

@@ -491,6 +491,10 @@ def test_overlapping_windows_interval_by_hand() -> None:
     assert alternating == pytest.approx(12.7062047 * np.std([1, 3, 1, 3], ddof=1) / 2, rel=1e-7)
     assert M.mean_ci95([1, 2, 3, 4], M.Overlap(0, ("a",) * 4)) == M.mean_ci95([1, 2, 3, 4])
     assert (M.Overlap.of_windows(["a"] * 5, 20, 5).lag, M.Overlap.of_windows(["a"], 20, 20).lag) == (3, 0)
+    # a window without a value counts for nothing: 3 values in blocks of 2 are 2 separate windows, and
+    # 2 values 1 apart are 1 (a t of one degree of freedom all the same)
+    assert M.Overlap(1, ("a",) * 4).blocks(np.array([True, True, True, False])) == 2
+    assert M.Overlap(3, ("a",) * 8).blocks(np.array([True, True] + [False] * 6)) == 1
     with pytest.raises(ValueError, match="3 window logs for 4 values"):
         M.mean_ci95([1, 2, 3, 4], M.Overlap(1, ("a",) * 3))
 
