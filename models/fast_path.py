@@ -27,14 +27,23 @@ from models.compiled import compiler_problem
 
 PRECISIONS = ("auto", "fp32", "bf16")
 """``auto``: bfloat16 where it is native (``native_bf16``), else float32."""
-_BF16_ISA_CAPS = ("AVX512_CORE_BF16", "AVX512_CORE_AMX", "AVX10")
+_BF16_ISA_CAPS = ("AVX512_CORE_BF16", "AVX512_CORE_FP16", "AVX512_CORE_AMX", "AVX10")
 """Values of ``ONEDNN_MAX_CPU_ISA`` that still let oneDNN use native bfloat16 instructions."""
+_UNCAPPED = ("", "ALL", "DEFAULT")
+"""How oneDNN spells no cap (``DEFAULT`` in oneDNN 3, ``ALL`` before)."""
+
+
+def onednn_cap() -> str:
+    """The ISA cap set for oneDNN (``ONEDNN_MAX_CPU_ISA``, or its old name ``DNNL_MAX_CPU_ISA``), upper case;
+    "" when there is none."""
+    cap = (os.environ.get("ONEDNN_MAX_CPU_ISA") or os.environ.get("DNNL_MAX_CPU_ISA") or "").upper()
+    return "" if cap in _UNCAPPED else cap
 
 
 def cpu_isa() -> str:
     """The vector ISA of ATen's CPU kernels (``AVX2``, ``AVX512``, …), with oneDNN's cap when one is set."""
     isa = torch.backends.cpu.get_cpu_capability()
-    cap = os.environ.get("ONEDNN_MAX_CPU_ISA") or os.environ.get("DNNL_MAX_CPU_ISA")
+    cap = onednn_cap()
     return f"{isa}, oneDNN capped at {cap}" if cap else isa
 
 
@@ -47,9 +56,9 @@ def native_bf16(device: torch.device | str = "cpu") -> bool:
     if device.type != "cpu":
         return False
     has = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
-    cap = (os.environ.get("ONEDNN_MAX_CPU_ISA") or os.environ.get("DNNL_MAX_CPU_ISA") or "ALL").upper()
+    cap = onednn_cap()
     aten = torch.backends.cpu.get_cpu_capability().upper()
-    return has and aten.startswith("AVX512") and (cap == "ALL" or cap.startswith(_BF16_ISA_CAPS))
+    return has and aten.startswith("AVX512") and (not cap or cap.startswith(_BF16_ISA_CAPS))
 
 
 def compile_problem(device: torch.device | str = "cpu") -> str | None:
@@ -89,6 +98,7 @@ class StepPath:
     bf16: bool
     auto_compile: bool = False
     notes: tuple[str, ...] = ()
+    compile_failed: bool = False  # the default compile was tried and failed: eager is its fallback
 
     def line(self) -> str:
         """One line for the user, e.g. ``path: cpu (AVX2), compiled, float32``."""
@@ -99,7 +109,7 @@ class StepPath:
 
     def as_eager(self, why: str) -> StepPath:
         """The same path run eager, with ``why`` noted (a compile that failed under the default)."""
-        return StepPath(self.device, self.isa, False, self.bf16, False, (*self.notes, f"eager: {why}"))
+        return StepPath(self.device, self.isa, False, self.bf16, False, (*self.notes, f"eager: {why}"), True)
 
     def as_dict(self) -> dict[str, object]:
         """The path as plain values (``--json``)."""

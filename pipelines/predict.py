@@ -200,7 +200,8 @@ class OnlinePredictor:
         previous = pose if self.pose is None else self.pose
         self.pose = pose
         poses = torch.from_numpy(np.stack([previous, pose]))[None]
-        return {"motion": ego_motion(poses, self.resolution_m)[:, 1].to(self.device)}
+        # [0, 1:2], not [:, 1]: a row-major (1, 3) row, which a compiled step takes without a copy
+        return {"motion": ego_motion(poses, self.resolution_m)[0, 1:2].to(self.device)}
 
 
 def run_settings(info: dict[str, Any]) -> tuple[int, int, int, int]:

@@ -140,8 +140,12 @@ def keep_up_hint(report: StreamReport, options: StreamOptions) -> str | None:
     tips = []
     path = report.path
     if path is not None and not path.compiled:
-        compiler = "a C++ compiler on PATH (the step then compiles)"
-        tips.append("without --no-compile" if options.compile is False else compiler)
+        if options.compile is False:
+            tips.append("without --no-compile")
+        elif path.compile_failed:  # a compiler is there: what failed is on the path line
+            tips.append("a step that compiles (the compile failed here, see the path line)")
+        else:
+            tips.append("a C++ compiler on PATH (the step then compiles)")
     if path is not None and not path.bf16 and native_bf16(path.device):
         tips.append("--precision auto")
     tips.append("a shorter --horizon")

@@ -10,7 +10,7 @@ from test_models import TINY_PREDNET
 
 import models
 from models.compiled import CompiledStepper, CompileFailed
-from models.fast_path import cache_dir, choose_path, cpu_isa, native_bf16, use_cache_dir
+from models.fast_path import cache_dir, choose_path, cpu_isa, native_bf16, onednn_cap, use_cache_dir
 from pipelines.predict import OnlinePredictor
 
 
@@ -20,6 +20,15 @@ def test_an_avx2_cap_means_no_native_bf16_and_is_named(monkeypatch) -> None:
     assert cpu_isa().endswith("oneDNN capped at AVX2")
     path = choose_path("cpu", compile=False, precision="auto")
     assert not path.bf16 and path.line() == f"path: cpu ({cpu_isa()}), eager, float32"
+
+
+def test_onednn_spelling_no_cap_is_no_cap(monkeypatch) -> None:
+    """oneDNN 3 spells "no cap" DEFAULT (ALL before): neither is named as a cap."""
+    for spelling in ("DEFAULT", "all"):
+        monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", spelling)
+        assert "capped" not in cpu_isa() and onednn_cap() == ""
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "avx512_core_fp16")
+    assert onednn_cap() == "AVX512_CORE_FP16" and cpu_isa().endswith("oneDNN capped at AVX512_CORE_FP16")
 
 
 def test_asked_for_bf16_runs_and_says_when_it_will_be_slower(monkeypatch) -> None:

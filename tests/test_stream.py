@@ -212,6 +212,10 @@ def test_a_chain_slower_than_the_sensor_says_so_and_what_to_try(drive, tmp_path)
     )
     no_compiler = keep_up_hint(slow(False), StreamOptions(out=tmp_path / "s.mcap"))
     assert "try a C++ compiler on PATH (the step then compiles) or a shorter --horizon" in no_compiler
+    failed = slow(False)  # a compiler is there, but the default compile failed: no advice to install one
+    failed.path = StepPath("cpu", "AVX2", compiled=True, bf16=False).as_eager("compiling the step failed: x")
+    hint = keep_up_hint(failed, StreamOptions(out=tmp_path / "s.mcap"))
+    assert "a step that compiles (the compile failed here, see the path line)" in hint and "C++" not in hint
     compiled = keep_up_hint(slow(True), StreamOptions(out=tmp_path / "s.mcap"))
     native = "--precision auto or " if native_bf16() else ""  # fp32 where bf16 is native
     assert compiled.endswith(f"dropped; try {native}a shorter --horizon (see the README)")
