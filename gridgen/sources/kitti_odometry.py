@@ -24,7 +24,7 @@ from gridgen.sources.base import (
     raise_error,
     rigid_transform_problem,
 )
-from gridgen.sources.kitti_text import parse_pose_line, read_pose_file, read_times
+from gridgen.sources.kitti_text import parse_pose_line, pose_of_frame, read_pose_file, read_times
 from gridgen.sources.points import read_velodyne_bin
 
 
@@ -149,14 +149,7 @@ class KittiOdometrySource(LogSource):
     def _sweep_pose(
         self, poses: list[np.ndarray | str] | None, line: int, sweep: Path, index: int
     ) -> np.ndarray:
-        if poses is None:
-            return np.eye(4)
-        if line >= len(poses):
-            raise FrameError(sweep, f"no pose line (pose file has only {len(poses)} lines)", frame=index)
-        pose = poses[line]
-        if isinstance(pose, str):
-            raise FrameError(sweep, pose, frame=index)
-        return pose
+        return np.eye(4) if poses is None else pose_of_frame(poses, line, sweep, frame=index)
 
 
 def _number(sweep: Path, index: int) -> int:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gridgen.errors import ReaderError
+from gridgen.errors import FrameError, ReaderError
 
 EARTH_RADIUS_M = 6378137.0
 """The Earth radius of KITTI's OXTS-to-Mercator conversion (its devkit's ``latlonToMercator``)."""
@@ -48,6 +48,20 @@ def read_pose_file(path: Path) -> list[np.ndarray | str]:
         except ValueError as exc:
             out.append(f"bad pose on line {number} of {path}: {exc}")
     return out
+
+
+def pose_of_frame(
+    poses: list[np.ndarray | str], line: int, where: object, frame: int | None = None
+) -> np.ndarray:
+    """The pose on line ``line`` (from 0) of :func:`read_pose_file`'s lines, for frame ``frame`` (``line``
+    when None); a FrameError naming ``where`` when the line is missing or bad (the frame is skipped, not
+    the log)."""
+    frame = line if frame is None else frame
+    if line >= len(poses):
+        raise FrameError(where, f"no pose line (pose file has only {len(poses)} lines)", frame=frame)
+    if isinstance(poses[line], str):
+        raise FrameError(where, str(poses[line]), frame=frame)
+    return np.asarray(poses[line])
 
 
 def read_times(path: Path) -> list[float | str]:

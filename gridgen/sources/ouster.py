@@ -46,7 +46,7 @@ from gridgen.sources.base import (
     identity_with_file,
     raise_error,
 )
-from gridgen.sources.kitti_text import read_pose_file
+from gridgen.sources.kitti_text import pose_of_frame, read_pose_file
 from gridgen.sources.pcap import Truncated, read_capture
 from gridgen.sources.velodyne_pcap import DATA_BYTES as VELODYNE_DATA_BYTES
 from gridgen.sources.velodyne_pcap import probe as probe_velodyne
@@ -378,7 +378,7 @@ class OusterSource(LogSource):
                 if use_own:
                     pose = scan.body_to_world[column] @ scan.sensor_info.sensor_to_body
                 elif poses is not None:
-                    pose = self._pose_line(poses, index) @ scan.sensor_info.sensor_to_body
+                    pose = pose_of_frame(poses, index, self.path) @ scan.sensor_info.sensor_to_body
                 else:
                     pose = np.eye(4)
                 if lut is None or (lut.w, lut.h) != (scan.w, scan.h):
@@ -390,13 +390,6 @@ class OusterSource(LogSource):
                 on_error(err)
                 continue
             yield Frame(t_ns=t_ns, points=points, sensor_pose=pose, index=index, source=str(self.path))
-
-    def _pose_line(self, poses: list[np.ndarray | str], index: int) -> np.ndarray:
-        if index >= len(poses):
-            raise FrameError(self.path, f"no pose line (pose file has only {len(poses)} lines)", frame=index)
-        if isinstance(poses[index], str):
-            raise FrameError(self.path, poses[index], frame=index)
-        return poses[index]
 
     def _check_column_spacing(self, scan: Any) -> None:
         """Refuse metadata of another mode: the columns per scan it gives, at its scan rate, must be as far

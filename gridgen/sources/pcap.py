@@ -101,12 +101,16 @@ def udp_datagram(frame: bytes, link: int, host_ns: int) -> Datagram | None:
             start += 4
         if ethertype != b"\x08\x00":
             return None
-    ip = frame[start:]
-    if len(ip) < 28 or ip[0] >> 4 != 4 or ip[9] != 17 or struct.unpack(">H", ip[6:8])[0] & 0x1FFF:
+    ip = start  # offsets into the frame, so the payload is its one copy
+    if len(frame) < ip + 28 or frame[ip] >> 4 != 4 or frame[ip + 9] != 17:
         return None
-    udp = ip[(ip[0] & 0x0F) * 4 :]
-    if len(udp) < 8:
+    if struct.unpack_from(">H", frame, ip + 6)[0] & 0x1FFF:  # a later fragment: no UDP header
         return None
-    sport, dport, length = struct.unpack(">HHH", udp[:6])
+    udp = ip + (frame[ip] & 0x0F) * 4
+    if len(frame) < udp + 8:
+        return None
+    sport, dport, length = struct.unpack_from(">HHH", frame, udp)
     size = max(length - 8, 0)
-    return Datagram(host_ns, (bytes(ip[12:16]), sport), dport, size, bytes(udp[8 : 8 + size]))
+    return Datagram(
+        host_ns, (bytes(frame[ip + 12 : ip + 16]), sport), dport, size, frame[udp + 8 : udp + 8 + size]
+    )

@@ -23,7 +23,7 @@ import numpy as np
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame
 from gridgen.sources.base import ESTIMATE_HINT, FrameErrorHandler, LogSource, identity_with_file, raise_error
-from gridgen.sources.kitti_text import read_pose_file, read_times
+from gridgen.sources.kitti_text import pose_of_frame, read_pose_file, read_times
 
 
 def stem_time_ns(stem: str) -> int | None:
@@ -148,10 +148,4 @@ class SweepFolderSource(LogSource):
 
     @staticmethod
     def _pose(sweep: Path, index: int, poses: list[np.ndarray | str] | None) -> np.ndarray:
-        if poses is None:
-            return np.eye(4)
-        if index >= len(poses):
-            raise FrameError(sweep, f"no pose line (pose file has only {len(poses)} lines)", frame=index)
-        if isinstance(poses[index], str):
-            raise FrameError(sweep, poses[index], frame=index)
-        return poses[index]
+        return np.eye(4) if poses is None else pose_of_frame(poses, index, sweep)

@@ -41,7 +41,7 @@ from gridgen.sources.base import (
     identity_with_file,
     raise_error,
 )
-from gridgen.sources.kitti_text import read_pose_file
+from gridgen.sources.kitti_text import pose_of_frame, read_pose_file
 from gridgen.sources.pcap import Datagram, Truncated, read_capture
 from gridgen.sources.points import finite_points
 
@@ -459,13 +459,7 @@ class VelodynePcapSource(LogSource):
         )
 
     def _pose(self, poses: list[np.ndarray | str] | None, index: int) -> np.ndarray:
-        if poses is None:
-            return np.eye(4)
-        if index >= len(poses):
-            raise FrameError(self.path, f"no pose line (pose file has only {len(poses)} lines)", frame=index)
-        if isinstance(poses[index], str):
-            raise FrameError(self.path, str(poses[index]), frame=index)
-        return np.asarray(poses[index])
+        return np.eye(4) if poses is None else pose_of_frame(poses, index, self.path)
 
 
 def _gap(dt_us: int) -> str:
