@@ -19,6 +19,7 @@ says what is missing, and ``CompileFailed`` carries a compile that failed anyway
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import shutil
 
@@ -40,8 +41,12 @@ class CompileFailed(ModelError, RuntimeError):
 
 
 def compiler_problem(device: torch.device | str = "cpu") -> str | None:
-    """Why a step cannot be compiled for ``device`` here (None: it can)."""
-    if torch.device(device).type != "cpu":
+    """Why a step cannot be compiled for ``device`` here (None: it can): a CPU needs a C++ compiler, a GPU
+    Triton."""
+    device = torch.device(device)
+    if device.type == "cuda" and importlib.util.find_spec("triton") is None:
+        return "compiling for a GPU needs Triton, which is not installed"
+    if device.type != "cpu":
         return None
     wanted = os.environ.get("CXX")
     found = (

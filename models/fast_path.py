@@ -16,7 +16,6 @@ pre-packing the graph cache would hit (11 s) but every step is about 10 % slower
 
 from __future__ import annotations
 
-import importlib.util
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,14 +58,6 @@ def native_bf16(device: torch.device | str = "cpu") -> bool:
     cap = onednn_cap()
     aten = torch.backends.cpu.get_cpu_capability().upper()
     return has and aten.startswith("AVX512") and (not cap or cap.startswith(_BF16_ISA_CAPS))
-
-
-def compile_problem(device: torch.device | str = "cpu") -> str | None:
-    """Why the step cannot be compiled for ``device`` here (None: it can)."""
-    device = torch.device(device)
-    if device.type == "cuda" and importlib.util.find_spec("triton") is None:
-        return "compiling for a GPU needs Triton, which is not installed"
-    return compiler_problem(device)
 
 
 def cache_dir() -> Path:
@@ -118,7 +109,7 @@ class StepPath:
 
 
 def choose_path(device: torch.device | str, compile: bool | None = None, precision: str = "auto") -> StepPath:
-    """The step's path on ``device``: ``compile`` None compiles when ``compile_problem`` finds nothing in
+    """The step's path on ``device``: ``compile`` None compiles when ``compiler_problem`` finds nothing in
     the way (else eager, noted), True always (a missing compiler is then the caller's error), False never;
     ``precision`` one of ``PRECISIONS``."""
     if precision not in PRECISIONS:
@@ -130,7 +121,7 @@ def choose_path(device: torch.device | str, compile: bool | None = None, precisi
     if precision == "bf16" and not native:
         lacks = "no AMX or AVX512-BF16" if device.type == "cpu" else "no native bfloat16"
         notes.append(f"bfloat16 is emulated on this {device.type} ({lacks}): slower than fp32")
-    problem = compile_problem(device) if compile is None else None
+    problem = compiler_problem(device) if compile is None else None
     if problem is not None:
         notes.append(f"eager: {problem}")
     compiled = compile if compile is not None else problem is None
