@@ -65,3 +65,25 @@ def compare(reports: list[str], out: Path, against: str = "persistence") -> str:
     """``train-models compare REPORTS --out OUT --against AGAINST``; its table, standings and paired lines."""
     command = [str(BIN / "train-models"), "compare", *reports, "--out", str(out), "--against", against]
     return subprocess.run(command, capture_output=True, text=True, check=True).stdout
+
+
+def initial_checkpoint(name: str, folder: Path, preset: str = "cpu") -> Path:
+    """``folder/name.pt``: model ``name`` with initial weights (seed 0) at ``preset``'s size, on 128 × 128
+    grids after the preset's pool or crop, with its window settings: what the latency benchmarks stream."""
+    import torch
+
+    import models
+    from models.layers import GATE_ORDER
+    from pipelines.config import load_train_config
+
+    config = load_train_config(None, [f"model={name}"], preset=preset)
+    grid = 128 // config.pool if not config.crop else config.crop
+    kwargs = models.grid_kwargs(name, dict(config.model_kwargs), (grid, grid))
+    torch.manual_seed(0)
+    model = models.build(name, **kwargs)
+    settings = {key: getattr(config, key) for key in ("n_context", "window", "pool", "crop")}
+    path = Path(folder) / f"{name}.pt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {"model_name": name, "model_kwargs": kwargs, "model": model.state_dict()}
+    torch.save(state | {"gate_order": GATE_ORDER, "config": settings}, path)
+    return path

@@ -33,12 +33,10 @@ from pathlib import Path
 import numpy as np
 import torch
 from _machine import describe
+from _project import initial_checkpoint
 
-import models
 from gridgen.shards import quantize_masses
 from gridgen.synth import synthesize_kitti
-from models.layers import GATE_ORDER
-from pipelines.config import load_train_config
 from pipelines.stream import TIMINGS, StreamOptions, percentiles, stream
 
 LEARNED = ("prednet", "prednet_taa", "prednet_saa", "predrnnpp", "cdna", "convlstm")
@@ -51,33 +49,6 @@ STEPS = {
 }
 """Each --steps name and the StreamOptions it streams with (``default``: what ``gridgen stream`` chooses
 here without flags, ``models.fast_path.choose_path``)."""
-
-
-def cpu_checkpoint(name: str, folder: Path) -> Path:
-    """A checkpoint of ``name`` at its cpu-preset size with the preset's grid settings (initial weights)."""
-    config = load_train_config(None, [f"model={name}"], preset="cpu")
-    grid = 128 // config.pool if not config.crop else config.crop
-    kwargs = models.grid_kwargs(name, dict(config.model_kwargs), (grid, grid))
-    torch.manual_seed(0)
-    model = models.build(name, **kwargs)
-    path = folder / f"{name}.pt"
-    settings = {
-        "n_context": config.n_context,
-        "window": config.window,
-        "pool": config.pool,
-        "crop": config.crop,
-    }
-    torch.save(
-        {
-            "model_name": name,
-            "model_kwargs": kwargs,
-            "model": model.state_dict(),
-            "gate_order": GATE_ORDER,
-            "config": settings,
-        },
-        path,
-    )
-    return path
 
 
 def main() -> None:
@@ -97,7 +68,7 @@ def main() -> None:
     if not logs.exists():
         synthesize_kitti(logs, drives=1, frames=args.frames, seed=0)
     log = next(p for p in logs.rglob("*_drive_*_sync") if p.is_dir())
-    runs = list(args.checkpoint) or [cpu_checkpoint(n, args.work) for n in args.models.split(",") if n]
+    runs = list(args.checkpoint) or [initial_checkpoint(n, args.work) for n in args.models.split(",") if n]
     print(f"# {describe()}")
     print(
         f"# {args.frames} sweeps of a synthetic 128 × 128 drive, --rate 0, --horizon {args.horizon}, "

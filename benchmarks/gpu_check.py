@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 import torch
-from _project import compare
+from _project import compare, initial_checkpoint
 
 import models
 from pipelines.config import TrainConfig, load_train_config
@@ -102,22 +102,13 @@ def stream_latency(name: str, work: Path, frames: int, device: torch.device) -> 
     """(the path's line, the stream's summary) of ``name`` at the paper's size on one synthetic 128 × 128
     drive of ``frames`` sweeps, streamed at ``--rate 0`` on ``device`` with the default path."""
     from gridgen.synth import synthesize_kitti
-    from models.layers import GATE_ORDER
     from pipelines.stream import StreamOptions, stream
 
     logs = work / f"stream_logs_{frames}"
     if not logs.exists():
         synthesize_kitti(logs, drives=1, frames=frames, seed=3)
     (log,) = sorted(p for p in logs.rglob("*_drive_*_sync") if p.is_dir())
-    config = load_train_config(None, [f"model={name}"], preset="reference")
-    kwargs = models.grid_kwargs(name, dict(config.model_kwargs), (128, 128))
-    torch.manual_seed(0)
-    checkpoint = work / "stream_runs" / f"{name}.pt"
-    checkpoint.parent.mkdir(parents=True, exist_ok=True)
-    settings = {"n_context": config.n_context, "window": config.window, "pool": 1, "crop": 0}
-    weights = models.build(name, **kwargs).state_dict()
-    state = {"model_name": name, "model_kwargs": kwargs, "gate_order": GATE_ORDER, "model": weights}
-    torch.save(state | {"config": settings}, checkpoint)
+    checkpoint = initial_checkpoint(name, work / "stream_runs", preset="reference")  # 128², pool 1
     options = StreamOptions(rate=0.0, horizon=15, out=work / "stream.mcap", device=device.type)
     report = stream(log, checkpoint, options)
     return report.path.line(), report.summary()
