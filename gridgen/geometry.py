@@ -7,8 +7,16 @@ import numpy as np
 
 
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
-    """3x3 rotation matrix of a quaternion (x, y, z, w), normalised first."""
-    return quaternions_to_matrices(np.asarray(q, dtype=np.float64)[None])[0]
+    """3x3 rotation matrix of a quaternion (x, y, z, w), normalised first (one at a time: the per-sweep
+    callers' case, without the array overhead of :func:`quaternions_to_matrices`)."""
+    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def quaternions_to_matrices(q: np.ndarray) -> np.ndarray:

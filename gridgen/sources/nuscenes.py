@@ -32,6 +32,7 @@ when the other is NaN); ``speed_mps`` is its horizontal norm, 0 where it is NaN.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -43,7 +44,7 @@ import numpy as np
 
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame, empty_boxes, is_moving
-from gridgen.geometry import quaternion_to_matrix, slerp, transform_matrix
+from gridgen.geometry import quaternions_to_matrices, slerp, transform_matrix
 from gridgen.sources import register_source
 from gridgen.sources.base import FrameErrorHandler, LogSource, raise_error
 from gridgen.sources.points import finite_points, read_float32_records
@@ -126,6 +127,7 @@ class Annotation:
     size: np.ndarray  # width, length, height
     rotation: np.ndarray  # x, y, z, w (gridgen.geometry's order)
     velocity: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    track: int = 0  # the instance's track id in a shard's boxes (``waymo_geometry.track_id``)
 
 
 @dataclass
@@ -198,6 +200,7 @@ class TableIndex:
         self.by_sample: dict[str, list[Annotation]] = {}
         links: dict[str, tuple[str, str, str]] = {}
         where = version_dir / "sample_annotation.json"
+        track_of = functools.cache(track_id)  # one hash per instance, not per annotation
         for r in tables["sample_annotation"]:
             try:
                 ann = Annotation(
@@ -207,6 +210,7 @@ class TableIndex:
                     translation=np.asarray(r["translation"], dtype=np.float64).reshape(3),
                     size=np.asarray(r["size"], dtype=np.float64).reshape(3),
                     rotation=xyzw(r["rotation"]),
+                    track=track_of(r["instance_token"]),
                 )
                 links[ann.token] = (r["sample_token"], r["prev"], r["next"])
             except (KeyError, TypeError, ValueError) as exc:
@@ -294,12 +298,7 @@ class TableIndex:
             if b is None:
                 out.append((a, a.translation, a.rotation, a.velocity))
                 continue
-            centre = np.array(
-                [
-                    np.interp(t, [t0, t1], [c0, c1])
-                    for c0, c1 in zip(b.translation, a.translation, strict=True)
-                ]
-            )
+            centre = b.translation + amount * (a.translation - b.translation)  # np.interp, t clamped
             velocity = _blend(b.velocity, a.velocity, amount)
             out.append((a, centre, slerp(b.rotation, a.rotation, amount), velocity))
         return out
@@ -322,11 +321,11 @@ def boxes_in_sensor(world: list, sensor_pose: np.ndarray) -> np.ndarray:
     inverse = np.linalg.inv(sensor_pose)
     rot, shift = inverse[:3, :3], inverse[:3, 3]
     centres = np.array([c for _, c, _, _ in world]) @ rot.T + shift
-    headings = np.array([quaternion_to_matrix(q)[:, 0] for _, _, q, _ in world]) @ rot.T
+    headings = quaternions_to_matrices(np.array([q for _, _, q, _ in world]))[:, :, 0] @ rot.T
     velocity = np.array([v for _, _, _, v in world])
     speed = np.nan_to_num(np.hypot(velocity[:, 0], velocity[:, 1]), nan=0.0)
     sizes = np.array([a.size for a, _, _, _ in world])
-    boxes["track_id"] = [track_id(a.instance) for a, _, _, _ in world]
+    boxes["track_id"] = [a.track for a, _, _, _ in world]
     boxes["category"] = [a.category for a, _, _, _ in world]
     boxes["x"], boxes["y"], boxes["z"] = centres[:, 0], centres[:, 1], centres[:, 2]
     boxes["length"], boxes["width"], boxes["height"] = sizes[:, 1], sizes[:, 0], sizes[:, 2]
