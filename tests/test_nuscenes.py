@@ -387,3 +387,22 @@ def test_split_nuscenes_assigns_the_official_scenes() -> None:
         TrainConfigError, match=r"split=nuscenes: 2 of 3 logs are not scenes .*synth-0001, synth-0002"
     ):
         make_split(config, ["scene-0001", "synth-0001", "synth-0002"])
+
+
+def test_gridgen_synth_writes_a_dataroot_the_devkit_and_the_reader_read(tmp_path) -> None:
+    """``gridgen synth --format nuscenes``: one v1.0-mini dataroot of ``--drives`` scenes that the devkit
+    loads, every sweep a sample_data, the same bytes again from the same seed."""
+    args = ["synth", "--format", "nuscenes", "--drives", "2", "--frames", "11", "--seed", "4", "-q"]
+    for name in ("a", "b"):
+        done = runner.invoke(app, [*args[:1], str(tmp_path / name), *args[1:]])
+        assert done.exit_code == 0, done.output
+        assert done.output.strip() == str(tmp_path / name)  # the dataroot: convert lists its scenes
+    nusc = NuScenes(version="v1.0-mini", dataroot=str(tmp_path / "a"), verbose=False)
+    assert [s["name"] for s in nusc.scene] == ["synth-0001", "synth-0002"]
+    lidar = [r for r in nusc.sample_data if r["channel"] == "LIDAR_TOP"]
+    assert len(lidar) == 22 and sum(r["is_key_frame"] for r in lidar) == 4  # a keyframe every 10th sweep
+    logs = find_logs([tmp_path / "a"], SourceOptions(every_sweep=True))
+    assert [log.name for log in logs] == ["synth-0001", "synth-0002"]
+    assert [len(log) for log in logs] == [11, 11]
+    for table in sorted((tmp_path / "a" / "v1.0-mini").glob("*.json")):
+        assert table.read_bytes() == (tmp_path / "b" / "v1.0-mini" / table.name).read_bytes()
