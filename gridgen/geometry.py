@@ -75,6 +75,15 @@ def transform_matrix(translation: np.ndarray, rotation: np.ndarray) -> np.ndarra
     return out
 
 
+def interpolate_transform(a: np.ndarray, b: np.ndarray, u: float) -> np.ndarray:
+    """The rigid 4x4 transform a fraction ``u`` of the way from ``a`` to ``b`` (slerp, linear translation)."""
+    out = np.eye(4)
+    q = slerp(matrix_to_quaternion(a[:3, :3]), matrix_to_quaternion(b[:3, :3]), u)
+    out[:3, :3] = quaternion_to_matrix(q)
+    out[:3, 3] = (1 - u) * a[:3, 3] + u * b[:3, 3]
+    return out
+
+
 def invert(transform: np.ndarray) -> np.ndarray:
     """Inverse of a rigid 4x4 transform."""
     out = np.eye(4)

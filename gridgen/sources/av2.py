@@ -52,14 +52,18 @@ import pyarrow.ipc
 from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame, empty_boxes, is_moving
 from gridgen.geometry import (
+    interpolate_transform,
     invert,
-    matrix_to_quaternion,
-    quaternion_to_matrix,
     quaternions_to_matrices,
-    slerp,
 )
 from gridgen.sources import register_source
-from gridgen.sources.base import FrameErrorHandler, LogSource, raise_error, rigid_transform_problem
+from gridgen.sources.base import (
+    FrameErrorHandler,
+    LogSource,
+    files_identity,
+    raise_error,
+    rigid_transform_problem,
+)
 from gridgen.sources.points import check_regular_file
 from gridgen.sources.waymo_geometry import track_id
 
@@ -211,16 +215,8 @@ class PoseTable:
                 f"no ego pose near this time (the neighbouring poses are {(t1 - t0) * 1e-9:.3f} s apart, "
                 f"more than {MAX_POSE_GAP_NS * 1e-9:.3f} s)"
             )
-        return interpolate(self.matrices[i - 1], self.matrices[i], (t_ns - t0) / (t1 - t0)), "interpolated"
-
-
-def interpolate(a: np.ndarray, b: np.ndarray, u: float) -> np.ndarray:
-    """The rigid transform a fraction ``u`` of the way from ``a`` to ``b`` (slerp, linear translation)."""
-    out = np.eye(4)
-    q = slerp(matrix_to_quaternion(a[:3, :3]), matrix_to_quaternion(b[:3, :3]), u)
-    out[:3, :3] = quaternion_to_matrix(q)
-    out[:3, 3] = (1 - u) * a[:3, 3] + u * b[:3, 3]
-    return out
+        u = (t_ns - t0) / (t1 - t0)
+        return interpolate_transform(self.matrices[i - 1], self.matrices[i], u), "interpolated"
 
 
 class Annotations:
@@ -373,13 +369,7 @@ class Av2Log(LogSource):
         """The sweeps and the three tables (not the camera images a full log also holds)."""
         tables = [self.path / POSES, self.path / CALIBRATION, self.path / ANNOTATIONS]
         files = [*self._sweeps.values(), *self._misnamed, *(p for p in tables if p.is_file())]
-        stats = [f.stat() for f in files]
-        return {
-            "path": str(self.path.resolve()),
-            "files": len(files),
-            "bytes": sum(s.st_size for s in stats),
-            "mtime_ns": max(s.st_mtime_ns for s in stats),
-        }
+        return files_identity(self.path, files)
 
     def pose_at(self, t_ns: int) -> tuple[np.ndarray, str] | str:
         """The log's ``city_SE3_egovehicle`` at ``t_ns`` and whether it is ``exact`` or ``interpolated``

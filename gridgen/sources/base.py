@@ -252,13 +252,18 @@ class LogSource(ABC):
     def identity(self) -> dict[str, object]:
         """What identifies this log's content for resumption: path, sizes and modification times."""
         files = [self.path] if self.path.is_file() else sorted(p for p in self.path.rglob("*") if p.is_file())
-        total = 0
-        latest = 0
-        for f in files:
-            st = f.stat()
-            total += st.st_size
-            latest = max(latest, st.st_mtime_ns)
-        return {"path": str(self.path.resolve()), "files": len(files), "bytes": total, "mtime_ns": latest}
+        return files_identity(self.path, files)
+
+
+def files_identity(path: Path, files: Iterable[Path]) -> dict[str, object]:
+    """A log's identity for resumption from the files it is read from: count, total size, latest mtime."""
+    stats = [Path(f).stat() for f in files]
+    return {
+        "path": str(Path(path).resolve()),
+        "files": len(stats),
+        "bytes": sum(s.st_size for s in stats),
+        "mtime_ns": max((s.st_mtime_ns for s in stats), default=0),
+    }
 
 
 def time_order_problem(dt_ns: int) -> str:

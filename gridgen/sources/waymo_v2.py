@@ -24,7 +24,14 @@ from gridgen.errors import FrameError, ReaderError
 from gridgen.frame import Frame, empty_boxes
 from gridgen.geometry import invert
 from gridgen.sources import register_source
-from gridgen.sources.base import ESTIMATE_HINT, FrameErrorHandler, LogSource, check_time_ns, raise_error
+from gridgen.sources.base import (
+    ESTIMATE_HINT,
+    FrameErrorHandler,
+    LogSource,
+    check_time_ns,
+    files_identity,
+    raise_error,
+)
 from gridgen.sources.waymo_geometry import (
     LASER_IDS,
     LASER_NAMES,
@@ -157,13 +164,7 @@ class WaymoV2Source(LogSource):
     def identity(self) -> dict[str, object]:
         """Sizes and modification times of every component file of this segment."""
         files = [self.component(c) for c in COMPONENTS if self.component(c).is_file()]
-        stats = [f.stat() for f in files]
-        return {
-            "path": str(self.path.resolve()),
-            "files": len(files),
-            "bytes": sum(s.st_size for s in stats),
-            "mtime_ns": max(s.st_mtime_ns for s in stats),
-        }
+        return files_identity(self.path, files)
 
     def wanted_lasers(self) -> set[int]:
         """Laser name numbers to merge (``options.lidars``; all five when empty)."""

@@ -16,7 +16,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from gridgen.geometry import invert, matrix_to_quaternion, quaternion_to_matrix, slerp
+from gridgen.geometry import interpolate_transform, invert, matrix_to_quaternion
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 TFMESSAGE = "tf2_msgs/msg/TFMessage"
@@ -167,15 +167,6 @@ class MessageFactory:
         )
 
 
-def interpolate_pose(a: np.ndarray, b: np.ndarray, u: float) -> np.ndarray:
-    """The rigid pose a fraction ``u`` of the way from ``a`` to ``b`` (lerp + slerp)."""
-    out = np.eye(4)
-    q = slerp(matrix_to_quaternion(a[:3, :3]), matrix_to_quaternion(b[:3, :3]), u)
-    out[:3, :3] = quaternion_to_matrix(q)
-    out[:3, 3] = (1 - u) * a[:3, 3] + u * b[:3, 3]
-    return out
-
-
 def body_velocity(prev: np.ndarray, cur: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Linear and angular velocity in ``cur``'s axes from the motion prev -> cur over ``dt_s``."""
     delta = invert(prev) @ cur
@@ -216,7 +207,8 @@ def drive_messages(
                 raise ValueError(f"sweep {k} at {t_ns} ns is not after the previous one ({prev.t_ns} ns)")
             prev_vehicle = np.asarray(prev.imu_pose, dtype=np.float64)
             t_mid = (int(prev.t_ns) + t_ns) // 2
-            mid = interpolate_pose(prev_vehicle, vehicle, (t_mid - int(prev.t_ns)) / (t_ns - int(prev.t_ns)))
+            u = (t_mid - int(prev.t_ns)) / (t_ns - int(prev.t_ns))
+            mid = interpolate_transform(prev_vehicle, vehicle, u)
             yield (
                 names.tf_topic,
                 t_mid,
@@ -254,6 +246,5 @@ __all__ = [
     "RosNames",
     "body_velocity",
     "drive_messages",
-    "interpolate_pose",
     "xyzirt_bytes",
 ]
