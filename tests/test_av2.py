@@ -405,3 +405,20 @@ def av2_example(folder: Path, times_s: Sequence[float], *, nan: bool = False, mi
 
 
 READER_EXAMPLES = {"av2": av2_example}
+
+
+def test_a_table_without_a_column_it_needs_names_the_columns(tmp_path) -> None:
+    """Only the columns used are read; one the file lacks is named with what it has, a cut file is damage."""
+    from gridgen.errors import FrameError, ReaderError
+    from gridgen.sources.av2 import read_feather_table
+
+    path = tmp_path / "0.feather"
+    feather.write_feather(
+        pa.table({"x": pa.array([1.0], pa.float16()), "y": pa.array([2.0], pa.float16())}), path
+    )
+    assert read_feather_table(path, ("y",)).column_names == ["y"]
+    with pytest.raises(FrameError, match=r"frame 3: missing columns \['z'\] \(has \['x', 'y'\]\)"):
+        read_feather_table(path, ("x", "z"), frame=3)
+    path.write_bytes(path.read_bytes()[:40])
+    with pytest.raises(ReaderError, match="cannot read Feather table"):
+        read_feather_table(path, ("x",))

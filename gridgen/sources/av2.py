@@ -123,12 +123,14 @@ def read_feather_table(path: Path, columns: tuple[str, ...], frame: int | None =
     try:
         if frame is not None:
             check_regular_file(path, frame)
-        with pa.memory_map(str(path)) as source:
-            names = pyarrow.ipc.open_file(source).schema.names
-        missing = [c for c in columns if c not in names]
-        if missing:
-            raise error(path, f"missing columns {missing} (has {names})", frame=frame)
         table = feather.read_table(path, columns=list(columns))
+    except pa.ArrowInvalid as exc:  # a column it lacks (named from its schema, read only then), or damage
+        names = _column_names(path)
+        missing = [c for c in columns if names is not None and c not in names]
+        if missing:
+            raise error(path, f"missing columns {missing} (has {names})", frame=frame) from None
+        text = " ".join(str(exc).split()) or type(exc).__name__
+        raise error(path, f"cannot read Feather table (cut or damaged file?): {text}", frame=frame) from None
     except FileNotFoundError:
         raise error(path, "file is missing", frame=frame) from None
     except (OSError, pa.ArrowException) as exc:
@@ -138,6 +140,15 @@ def read_feather_table(path: Path, columns: tuple[str, ...], frame: int | None =
     if problem is not None:
         raise error(path, problem, frame=frame)
     return table
+
+
+def _column_names(path: Path) -> list[str] | None:
+    """The column names in a Feather file's schema (None when even that cannot be read)."""
+    try:
+        with pa.memory_map(str(path)) as source:
+            return pyarrow.ipc.open_file(source).schema.names
+    except (OSError, pa.ArrowException):
+        return None
 
 
 def column_problem(table: pa.Table) -> str | None:
